@@ -1,0 +1,347 @@
+//! The body model: which sensor node sits on which segment, and which node is its parent.
+//!
+//! A body is a tree of nodes. Each node is one MARG sensor, named `<SOU>_<k>` where `<SOU>` is the unit
+//! that carries it and `k` is 0 (AD0 → GND, I2C 0x68) or 1 (AD0 → 3V3, 0x69). Exactly one node has no
+//! parent: the *anchor*, whose rotation is absolute; every other rotation is relative to its parent.
+//! The default is the thesis's Table 1 ([`Body::table1`]); any other tree (an animal, a machine) loads
+//! from a JSON file in the same layout as `bodies/human12.json`.
+//!
+//! Geometry (offsets, segment directions and lengths) is given in the T-pose in the body frame
+//! x forward, y left, z up, in metres. Rotation conventions live in [`rotation`].
+//!
+//! Invariants of a constructed [`Body`]: ids are unique and well formed, there is one anchor, every
+//! parent exists, there is no cycle, and [`Body::nodes`] is in topological order (parents first).
+
+pub mod rotation;
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+pub use rotation::{EulerZyx, Rot};
+
+/// One sensor node of a body.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Node {
+    /// `<SOU>_<0|1>`, e.g. `N1_0`.
+    pub id: String,
+    /// The parent node's id; `None` for the anchor.
+    pub parent: Option<String>,
+    /// The body segment this sensor measures, e.g. `right_upper_arm`.
+    pub segment: String,
+    /// Position of this node's joint relative to its parent's joint in the T-pose (m, body frame).
+    pub offset: [f64; 3],
+    /// Direction of the segment from its joint in the T-pose (body frame; normalised on load).
+    pub direction: [f64; 3],
+    /// Segment length (m).
+    pub length: f64,
+}
+
+impl Node {
+    /// The SOU that carries this node (`N1` for `N1_0`).
+    pub fn sou(&self) -> &str {
+        split_node_id(&self.id).map(|(s, _)| s).unwrap_or(&self.id)
+    }
+    /// 0 or 1: which of the SOU's two sensors this is.
+    pub fn slot(&self) -> usize {
+        split_node_id(&self.id).map(|(_, k)| k).unwrap_or(0)
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BodyFile {
+    name: String,
+    #[serde(default)]
+    description: String,
+    nodes: Vec<Node>,
+}
+
+/// A validated body tree.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Body {
+    pub name: String,
+    pub description: String,
+    nodes: Vec<Node>,
+    #[serde(skip)]
+    index: HashMap<String, usize>,
+    #[serde(skip)]
+    parents: Vec<Option<usize>>,
+}
+
+/// What is wrong with a body description; every variant names where.
+#[derive(Debug, thiserror::Error)]
+pub enum BodyError {
+    #[error("{origin}: cannot read: {source}")]
+    Io { origin: String, source: std::io::Error },
+    #[error("{origin}: not a body file: {source}")]
+    Json { origin: String, source: serde_json::Error },
+    #[error("{origin}: body has no nodes")]
+    Empty { origin: String },
+    #[error("{origin}: node #{index} id {id:?} is not of the form <SOU>_<0|1> (SOU: letters and digits)")]
+    BadId { origin: String, index: usize, id: String },
+    #[error("{origin}: node {id:?} is listed twice")]
+    Duplicate { origin: String, id: String },
+    #[error("{origin}: node {id:?} has parent {parent:?}, which is not a node of this body")]
+    MissingParent { origin: String, id: String, parent: String },
+    #[error("{origin}: body needs exactly one anchor (a node with \"parent\": null); found {found:?}")]
+    Anchors { origin: String, found: Vec<String> },
+    #[error("{origin}: nodes {nodes:?} form a cycle (never reach the anchor)")]
+    Cycle { origin: String, nodes: Vec<String> },
+    #[error("{origin}: node {id:?}: {what}")]
+    BadGeometry { origin: String, id: String, what: String },
+}
+
+/// Splits `N1_0` into (`N1`, 0).
+pub fn split_node_id(id: &str) -> Option<(&str, usize)> {
+    let (sou, k) = id.rsplit_once('_')?;
+    let slot = match k {
+        "0" => 0,
+        "1" => 1,
+        _ => return None,
+    };
+    if sou.is_empty() || sou.len() > 16 || !sou.bytes().all(|b| b.is_ascii_alphanumeric()) {
+        return None;
+    }
+    Some((sou, slot))
+}
+
+/// The node id of slot `k` of SOU `sou`.
+pub fn node_id(sou: &str, slot: usize) -> String {
+    format!("{sou}_{slot}")
+}
+
+const TABLE1_JSON: &str = include_str!("../bodies/human12.json");
+
+impl Body {
+    /// The thesis's 12-node human body (Table 1).
+    pub fn table1() -> Body {
+        Body::from_json_str(TABLE1_JSON, "built-in human12.json").expect("the built-in body is valid")
+    }
+
+    /// Loads and validates a body file.
+    pub fn load(path: &Path) -> Result<Body, BodyError> {
+        let origin = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| BodyError::Io { origin: origin.clone(), source })?;
+        Body::from_json_str(&text, &origin)
+    }
+
+    /// Parses and validates a body description; `origin` names it in errors.
+    pub fn from_json_str(text: &str, origin: &str) -> Result<Body, BodyError> {
+        let file: BodyFile =
+            serde_json::from_str(text).map_err(|source| BodyError::Json { origin: origin.into(), source })?;
+        Body::new(file.name, file.description, file.nodes, origin)
+    }
+
+    /// Validates a list of nodes into a body, ordering them parents first.
+    pub fn new(name: String, description: String, nodes: Vec<Node>, origin: &str) -> Result<Body, BodyError> {
+        let o = || origin.to_string();
+        if nodes.is_empty() {
+            return Err(BodyError::Empty { origin: o() });
+        }
+        let mut seen = HashMap::new();
+        for (i, n) in nodes.iter().enumerate() {
+            if split_node_id(&n.id).is_none() {
+                return Err(BodyError::BadId { origin: o(), index: i, id: n.id.clone() });
+            }
+            if seen.insert(n.id.clone(), i).is_some() {
+                return Err(BodyError::Duplicate { origin: o(), id: n.id.clone() });
+            }
+            let finite = n.offset.iter().chain(n.direction.iter()).all(|v| v.is_finite());
+            if !finite || !n.length.is_finite() || n.length < 0.0 {
+                return Err(BodyError::BadGeometry {
+                    origin: o(),
+                    id: n.id.clone(),
+                    what: "offset, direction and length must be finite and length ≥ 0".into(),
+                });
+            }
+            if n.direction.iter().map(|v| v * v).sum::<f64>() < 1e-18 {
+                return Err(BodyError::BadGeometry { origin: o(), id: n.id.clone(), what: "direction is zero".into() });
+            }
+        }
+        for n in &nodes {
+            if let Some(p) = &n.parent {
+                if !seen.contains_key(p) {
+                    return Err(BodyError::MissingParent { origin: o(), id: n.id.clone(), parent: p.clone() });
+                }
+            }
+        }
+        let anchors: Vec<String> = nodes.iter().filter(|n| n.parent.is_none()).map(|n| n.id.clone()).collect();
+        if anchors.len() != 1 {
+            return Err(BodyError::Anchors { origin: o(), found: anchors });
+        }
+        // Topological order by repeated sweeps; whatever is left over sits on a cycle.
+        let mut ordered: Vec<Node> = Vec::with_capacity(nodes.len());
+        let mut placed: HashMap<String, usize> = HashMap::new();
+        let mut rest: Vec<Node> = nodes;
+        loop {
+            let before = rest.len();
+            let mut keep = Vec::new();
+            for n in rest {
+                let ready = match &n.parent {
+                    None => true,
+                    Some(p) => placed.contains_key(p),
+                };
+                if ready {
+                    placed.insert(n.id.clone(), ordered.len());
+                    ordered.push(n);
+                } else {
+                    keep.push(n);
+                }
+            }
+            rest = keep;
+            if rest.is_empty() {
+                break;
+            }
+            if rest.len() == before {
+                return Err(BodyError::Cycle { origin: o(), nodes: rest.into_iter().map(|n| n.id).collect() });
+            }
+        }
+        for n in &mut ordered {
+            let norm = n.direction.iter().map(|v| v * v).sum::<f64>().sqrt();
+            n.direction.iter_mut().for_each(|v| *v /= norm);
+        }
+        let parents = ordered.iter().map(|n| n.parent.as_ref().map(|p| placed[p])).collect();
+        Ok(Body { name, description, nodes: ordered, index: placed, parents })
+    }
+
+    /// The nodes, parents before children.
+    pub fn nodes(&self) -> &[Node] {
+        &self.nodes
+    }
+
+    /// The node's index in [`Body::nodes`].
+    pub fn index_of(&self, id: &str) -> Option<usize> {
+        self.index.get(id).copied()
+    }
+
+    pub fn node(&self, id: &str) -> Option<&Node> {
+        self.index_of(id).map(|i| &self.nodes[i])
+    }
+
+    /// Index of the parent of node `i` (`None` for the anchor).
+    pub fn parent_index(&self, i: usize) -> Option<usize> {
+        self.parents[i]
+    }
+
+    /// The anchor (always index 0).
+    pub fn anchor(&self) -> &Node {
+        &self.nodes[0]
+    }
+
+    /// Indices of the children of node `i`.
+    pub fn children(&self, i: usize) -> Vec<usize> {
+        (0..self.nodes.len()).filter(|&c| self.parents[c] == Some(i)).collect()
+    }
+
+    /// Number of nodes from the anchor to `i`, both included (the thesis's "chain length").
+    pub fn chain_length(&self, i: usize) -> usize {
+        let mut n = 1;
+        let mut cur = i;
+        while let Some(p) = self.parents[cur] {
+            n += 1;
+            cur = p;
+        }
+        n
+    }
+
+    /// The SOU ids the body expects, sorted, without duplicates.
+    pub fn sou_ids(&self) -> Vec<String> {
+        let mut v: Vec<String> = self.nodes.iter().map(|n| n.sou().to_string()).collect();
+        v.sort();
+        v.dedup();
+        v
+    }
+
+    /// The body as a JSON document in the file layout (for session metadata).
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({ "name": self.name, "description": self.description, "nodes": self.nodes })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn node(id: &str, parent: Option<&str>) -> Node {
+        Node {
+            id: id.into(),
+            parent: parent.map(Into::into),
+            segment: format!("seg_{id}"),
+            offset: [0.0; 3],
+            direction: [0.0, 0.0, 1.0],
+            length: 0.1,
+        }
+    }
+
+    #[test]
+    fn table1_matches_the_thesis() {
+        let b = Body::table1();
+        let expect = [
+            ("N0_0", None),
+            ("N0_1", Some("N0_0")),
+            ("N1_0", Some("N0_1")),
+            ("N1_1", Some("N1_0")),
+            ("N2_0", Some("N0_1")),
+            ("N2_1", Some("N2_0")),
+            ("N3_0", Some("N0_0")),
+            ("N3_1", Some("N3_0")),
+            ("N4_0", Some("N0_0")),
+            ("N4_1", Some("N4_0")),
+            ("N5_0", Some("N0_1")),
+            ("N5_1", Some("N5_0")),
+        ];
+        assert_eq!(b.nodes().len(), 12);
+        for (id, parent) in expect {
+            let n = b.node(id).unwrap_or_else(|| panic!("missing {id}"));
+            assert_eq!(n.parent.as_deref(), parent, "{id}");
+        }
+        assert_eq!(b.anchor().id, "N0_0");
+        // Table 7's chain lengths.
+        assert_eq!(b.chain_length(b.index_of("N1_1").unwrap()), 4);
+        assert_eq!(b.chain_length(b.index_of("N3_0").unwrap()), 2);
+        assert_eq!(b.sou_ids(), vec!["N0", "N1", "N2", "N3", "N4", "N5"]);
+    }
+
+    #[test]
+    fn topological_order_puts_parents_first() {
+        let b = Body::new("t".into(), String::new(), vec![node("A0_1", Some("A0_0")), node("A0_0", None)], "t").unwrap();
+        assert_eq!(b.nodes()[0].id, "A0_0");
+        assert_eq!(b.parent_index(1), Some(0));
+    }
+
+    #[test]
+    fn errors_name_the_problem() {
+        let err = |nodes: Vec<Node>| Body::new("t".into(), String::new(), nodes, "dog.json").unwrap_err().to_string();
+        assert!(err(vec![]).contains("no nodes"));
+        let e = err(vec![node("A0_0", None), node("A0_0", None)]);
+        assert!(e.contains("dog.json") && e.contains("twice"), "{e}");
+        let e = err(vec![node("A0_0", None), node("A0_1", Some("B9_0"))]);
+        assert!(e.contains("B9_0") && e.contains("A0_1"), "{e}");
+        let e = err(vec![node("A0_0", None), node("A1_0", None)]);
+        assert!(e.contains("exactly one anchor"), "{e}");
+        let e = err(vec![node("A0_0", None), node("A1_0", Some("A1_1")), node("A1_1", Some("A1_0"))]);
+        assert!(e.contains("cycle") && e.contains("A1_0"), "{e}");
+        let e = err(vec![node("tail", None)]);
+        assert!(e.contains("<SOU>_<0|1>"), "{e}");
+        let mut n = node("A0_0", None);
+        n.length = f64::NAN;
+        assert!(err(vec![n]).contains("finite"));
+    }
+
+    #[test]
+    fn unknown_fields_are_rejected() {
+        let e = Body::from_json_str(r#"{"name":"x","nodes":[],"colour":1}"#, "x.json").unwrap_err().to_string();
+        assert!(e.contains("x.json") && e.contains("colour"), "{e}");
+    }
+
+    #[test]
+    fn node_ids_split() {
+        assert_eq!(split_node_id("N12_1"), Some(("N12", 1)));
+        assert_eq!(split_node_id("N1_2"), None);
+        assert_eq!(split_node_id("_0"), None);
+        assert_eq!(split_node_id("N-1_0"), None);
+    }
+}

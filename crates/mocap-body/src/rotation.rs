@@ -1,0 +1,168 @@
+//! Rotation conventions shared by every node. Read this before touching an angle.
+//!
+//! * **Quaternions** are w-first, unit, and map the *sensor (or segment) frame to the earth frame*:
+//!   `v_earth = q ⊗ v_sensor ⊗ q⁻¹`.
+//! * **Earth frame** is NWU, as in Madgwick's report: x = magnetic north, y = west, z = up.
+//! * **Euler angles** are intrinsic ZYX ("yaw, pitch, roll", aerospace order) of that rotation:
+//!   `R = Rz(yaw) · Ry(pitch) · Rx(roll)`, yaw ∈ (−180, 180], pitch ∈ [−90, 90], roll ∈ (−180, 180].
+//! * **What an SOU prints** (the Arduino MadgwickAHRS library's `getYaw/getPitch/getRoll`) is the same
+//!   ZYX triple in degrees *except that yaw is shifted by +180°* so it spans [0, 360]. Use
+//!   [`from_sou_euler`] / [`to_sou_euler`] at that boundary and nowhere else.
+//!
+//! Relative rotations between a parent and a child segment are `q_rel = q_parent⁻¹ ⊗ q_child`, so that
+//! `q_child = q_parent ⊗ q_rel` (forward kinematics composes from the anchor outwards).
+
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
+/// A unit quaternion mapping a local frame to its parent (or earth) frame, w-first.
+pub type Rot = UnitQuaternion<f64>;
+
+/// The yaw offset the Arduino library adds to its yaw (degrees).
+pub const SOU_YAW_OFFSET_DEG: f64 = 180.0;
+
+/// ZYX Euler angles in degrees: `R = Rz(yaw)·Ry(pitch)·Rx(roll)`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EulerZyx {
+    pub yaw: f64,
+    pub pitch: f64,
+    pub roll: f64,
+}
+
+/// Rotation from ZYX Euler angles in degrees.
+pub fn from_euler_zyx(e: EulerZyx) -> Rot {
+    let (y, p, r) = (e.yaw.to_radians(), e.pitch.to_radians(), e.roll.to_radians());
+    // Rz(yaw) * Ry(pitch) * Rx(roll), written out so the convention is visible.
+    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), y)
+        * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), p)
+        * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), r)
+}
+
+/// ZYX Euler angles in degrees of a rotation (the inverse of [`from_euler_zyx`]); pitch is clamped at
+/// the poles so the result is never NaN.
+pub fn to_euler_zyx(q: &Rot) -> EulerZyx {
+    let (w, x, y, z) = (q.w, q.i, q.j, q.k);
+    let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
+    let sinp = (2.0 * (w * y - x * z)).clamp(-1.0, 1.0);
+    let pitch = sinp.asin();
+    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+    EulerZyx { yaw: yaw.to_degrees(), pitch: pitch.to_degrees(), roll: roll.to_degrees() }
+}
+
+/// Rotation from the angles an SOU prints (yaw includes the +180° offset).
+pub fn from_sou_euler(yaw_reported: f64, pitch: f64, roll: f64) -> Rot {
+    from_euler_zyx(EulerZyx { yaw: yaw_reported - SOU_YAW_OFFSET_DEG, pitch, roll })
+}
+
+/// The angles an SOU would print for a rotation: yaw + 180 ∈ [0, 360].
+pub fn to_sou_euler(q: &Rot) -> EulerZyx {
+    let mut e = to_euler_zyx(q);
+    e.yaw += SOU_YAW_OFFSET_DEG;
+    e
+}
+
+/// Rotation from a w-first quaternion, normalised; `None` if it is not finite or is (near) zero.
+pub fn from_wxyz(q: [f64; 4]) -> Option<Rot> {
+    if !q.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let raw = Quaternion::new(q[0], q[1], q[2], q[3]);
+    if raw.norm() < 1e-9 {
+        return None;
+    }
+    Some(UnitQuaternion::from_quaternion(raw))
+}
+
+/// The w-first components of a rotation.
+pub fn to_wxyz(q: &Rot) -> [f64; 4] {
+    [q.w, q.i, q.j, q.k]
+}
+
+/// `q_parent⁻¹ ⊗ q_child`: the child's rotation expressed in its parent's frame.
+pub fn relative(parent: &Rot, child: &Rot) -> Rot {
+    parent.inverse() * child
+}
+
+/// The angle of a rotation in degrees, in [0, 180].
+pub fn angle_deg(q: &Rot) -> f64 {
+    q.angle().to_degrees()
+}
+
+/// The angle between two rotations in degrees, in [0, 180].
+pub fn angle_between_deg(a: &Rot, b: &Rot) -> f64 {
+    a.angle_to(b).to_degrees()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn yaw_is_a_turn_about_up() {
+        let q = from_euler_zyx(EulerZyx { yaw: 90.0, pitch: 0.0, roll: 0.0 });
+        // The sensor's x axis (north at rest) now points west (+y in NWU).
+        let v = q * Vector3::x();
+        assert!((v - Vector3::y()).norm() < 1e-12, "{v}");
+    }
+
+    #[test]
+    fn pitch_positive_tilts_nose_down() {
+        // Ry(+θ) maps x towards −z: positive pitch is nose down in NWU, as the Arduino library reports.
+        let q = from_euler_zyx(EulerZyx { yaw: 0.0, pitch: 30.0, roll: 0.0 });
+        let v = q * Vector3::x();
+        assert!(v.z < -0.49 && v.z > -0.51, "{v}");
+    }
+
+    #[test]
+    fn order_is_zyx_not_xyz() {
+        let e = EulerZyx { yaw: 40.0, pitch: 20.0, roll: 10.0 };
+        let q = from_euler_zyx(e);
+        let manual = UnitQuaternion::from_euler_angles(
+            e.roll.to_radians(),
+            e.pitch.to_radians(),
+            e.yaw.to_radians(),
+        ); // nalgebra: roll, then pitch, then yaw about fixed axes == Rz·Ry·Rx
+        assert!(q.angle_to(&manual) < 1e-12);
+    }
+
+    #[test]
+    fn sou_offset_round_trip() {
+        let q = from_sou_euler(0.0, 0.0, 0.0);
+        // yaw 0 reported = −180° true heading.
+        assert!((angle_deg(&q) - 180.0).abs() < 1e-9);
+        let e = to_sou_euler(&from_sou_euler(359.5, -10.0, 170.0));
+        assert!((e.yaw - 359.5).abs() < 1e-9 && (e.pitch + 10.0).abs() < 1e-9 && (e.roll - 170.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn gimbal_pole_is_finite() {
+        let e = to_euler_zyx(&from_euler_zyx(EulerZyx { yaw: 10.0, pitch: 90.0, roll: 5.0 }));
+        assert!(e.yaw.is_finite() && e.roll.is_finite());
+        assert!((e.pitch - 90.0).abs() < 1e-4);
+    }
+
+    #[test]
+    fn bad_quaternions_are_rejected() {
+        assert!(from_wxyz([f64::NAN, 0.0, 0.0, 0.0]).is_none());
+        assert!(from_wxyz([0.0; 4]).is_none());
+        assert!(from_wxyz([2.0, 0.0, 0.0, 0.0]).is_some());
+    }
+
+    proptest! {
+        #[test]
+        fn euler_round_trip(yaw in -179.9f64..180.0, pitch in -89.0f64..89.0, roll in -179.9f64..180.0) {
+            let e = to_euler_zyx(&from_euler_zyx(EulerZyx { yaw, pitch, roll }));
+            prop_assert!((e.yaw - yaw).abs() < 1e-7);
+            prop_assert!((e.pitch - pitch).abs() < 1e-7);
+            prop_assert!((e.roll - roll).abs() < 1e-7);
+        }
+
+        #[test]
+        fn relative_composes(a in proptest::array::uniform4(-1.0f64..1.0), b in proptest::array::uniform4(-1.0f64..1.0)) {
+            prop_assume!(from_wxyz(a).is_some() && from_wxyz(b).is_some());
+            let (p, c) = (from_wxyz(a).unwrap(), from_wxyz(b).unwrap());
+            let rel = relative(&p, &c);
+            prop_assert!((p * rel).angle_to(&c) < 1e-9);
+        }
+    }
+}

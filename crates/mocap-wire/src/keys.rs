@@ -1,0 +1,111 @@
+//! Every Zenoh key expression the project uses, built here and nowhere else.
+//!
+//! All keys live under `mocap/<rig>/…`, where `<rig>` names one wearer's set of units (default: the
+//! bridge's host name). Name chunks are checked by [`check_chunk`]: letters, digits, `_` and `-` only,
+//! so no key ever contains wildcards or Zenoh's `@` internals.
+
+/// The root of every key.
+pub const ROOT: &str = "mocap";
+
+/// Checks that `s` can be one chunk of a key: 1–64 of `[A-Za-z0-9_-]`.
+pub fn check_chunk(what: &str, s: &str) -> Result<(), String> {
+    if s.is_empty() || s.len() > 64 || !s.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-') {
+        return Err(format!("{what} {s:?} must be 1–64 letters, digits, '_' or '-'"));
+    }
+    Ok(())
+}
+
+/// Turns a host name into a valid rig name (`pi-4.local` → `pi-4_local`).
+pub fn sanitize_chunk(s: &str) -> String {
+    let t: String = s
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '-' { c } else { '_' })
+        .take(64)
+        .collect();
+    if t.is_empty() {
+        "rig".into()
+    } else {
+        t
+    }
+}
+
+/// `mocap/<rig>/sou/<SOU>` — postcard [`crate::SouSample`], one per accepted line of that SOU.
+pub fn sou(rig: &str, sou: &str) -> String {
+    format!("{ROOT}/{rig}/sou/{sou}")
+}
+
+/// `mocap/<rig>/sou/*` — every SOU of a rig.
+pub fn sou_all(rig: &str) -> String {
+    format!("{ROOT}/{rig}/sou/*")
+}
+
+/// `mocap/<rig>/alive/<SOU>` — liveliness token held while that SOU delivers valid lines.
+pub fn alive(rig: &str, sou: &str) -> String {
+    format!("{ROOT}/{rig}/alive/{sou}")
+}
+
+/// `mocap/<rig>/alive/*`.
+pub fn alive_all(rig: &str) -> String {
+    format!("{ROOT}/{rig}/alive/*")
+}
+
+/// `mocap/<rig>/bridge/status` — queryable; replies JSON (see docs/wire.md).
+pub fn bridge_status(rig: &str) -> String {
+    format!("{ROOT}/{rig}/bridge/status")
+}
+
+/// `mocap/<rig>/bridge/control` — queryable; payload is a UTF-8 command (`reset <SOU|all>`), reply JSON.
+pub fn bridge_control(rig: &str) -> String {
+    format!("{ROOT}/{rig}/bridge/control")
+}
+
+/// `mocap/<rig>/bridge/history/<SOU>` — queryable with parameters [`crate::SeqRange`]; one reply per
+/// sample still held, each a postcard [`crate::SouSample`].
+pub fn bridge_history(rig: &str, sou: &str) -> String {
+    format!("{ROOT}/{rig}/bridge/history/{sou}")
+}
+
+/// `mocap/<rig>/recorder/<name>/control` — a recorder's control queryable.
+pub fn recorder_control(rig: &str, name: &str) -> String {
+    format!("{ROOT}/{rig}/recorder/{name}/control")
+}
+
+/// `mocap/<rig>/joint/<node>` — one node's relative rotation, from the processor.
+pub fn joint(rig: &str, node: &str) -> String {
+    format!("{ROOT}/{rig}/joint/{node}")
+}
+
+/// `mocap/<rig>/pose` — a whole-body frame, from the processor.
+pub fn pose(rig: &str) -> String {
+    format!("{ROOT}/{rig}/pose")
+}
+
+/// The SOU id at the end of a `mocap/<rig>/sou/<SOU>` key.
+pub fn sou_of_key(key: &str) -> Option<&str> {
+    let mut it = key.rsplitn(3, '/');
+    let sou = it.next()?;
+    (it.next()? == "sou").then_some(sou)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_have_the_documented_shape() {
+        assert_eq!(sou("demo", "N3"), "mocap/demo/sou/N3");
+        assert_eq!(alive("demo", "N3"), "mocap/demo/alive/N3");
+        assert_eq!(bridge_history("demo", "N3"), "mocap/demo/bridge/history/N3");
+        assert_eq!(sou_of_key("mocap/demo/sou/N3"), Some("N3"));
+        assert_eq!(sou_of_key("mocap/demo/alive/N3"), None);
+    }
+
+    #[test]
+    fn chunks_are_checked() {
+        assert!(check_chunk("rig", "demo-1_a").is_ok());
+        for bad in ["", "a/b", "a*", "@x", "a b", "$x"] {
+            assert!(check_chunk("rig", bad).is_err(), "{bad}");
+        }
+        assert_eq!(sanitize_chunk("pi-4.local"), "pi-4_local");
+    }
+}

@@ -1,0 +1,194 @@
+//! Postcard encoding of every payload: one [`encode`] and one [`decode`] for all of them.
+//!
+//! Decoding is strict: the first byte must be [`WIRE_VERSION`], the whole buffer must be consumed
+//! (no trailing bytes), and each type's own checks ([`Payload::validate`]) must pass. Lengths are
+//! bounded by the buffer itself, so a hostile length prefix cannot make us allocate.
+
+use serde::{de::DeserializeOwned, Serialize};
+
+use crate::sample::{Orientation, SouSample, MAX_SOU_ID, WIRE_VERSION};
+
+/// A type that travels as a postcard payload.
+pub trait Payload: Serialize + DeserializeOwned {
+    /// The payload's format byte (its first field).
+    fn format(&self) -> u8;
+    /// Checks beyond the encoding itself; the message names the field.
+    fn validate(&self) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+/// Why a payload was refused.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum DecodeError {
+    #[error("empty payload")]
+    Empty,
+    #[error("payload format {found}, this build reads format {WIRE_VERSION}")]
+    Version { found: u8 },
+    #[error("malformed payload: {0}")]
+    Malformed(String),
+    #[error("{0} trailing bytes after the payload")]
+    Trailing(usize),
+    #[error("invalid payload: {0}")]
+    Invalid(String),
+}
+
+/// Encodes a payload.
+pub fn encode<T: Payload>(value: &T) -> Vec<u8> {
+    // Serialising our own plain structs into a Vec cannot fail.
+    postcard::to_allocvec(value).unwrap_or_default()
+}
+
+/// Decodes a payload strictly.
+pub fn decode<T: Payload>(bytes: &[u8]) -> Result<T, DecodeError> {
+    match bytes.first() {
+        None => return Err(DecodeError::Empty),
+        Some(&v) if v != WIRE_VERSION => return Err(DecodeError::Version { found: v }),
+        _ => {}
+    }
+    let (value, rest): (T, &[u8]) =
+        postcard::take_from_bytes(bytes).map_err(|e| DecodeError::Malformed(e.to_string()))?;
+    if !rest.is_empty() {
+        return Err(DecodeError::Trailing(rest.len()));
+    }
+    value.validate().map_err(DecodeError::Invalid)?;
+    Ok(value)
+}
+
+impl Payload for SouSample {
+    fn format(&self) -> u8 {
+        self.format
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if self.sou.is_empty() || self.sou.len() > MAX_SOU_ID || !self.sou.bytes().all(|b| b.is_ascii_alphanumeric()) {
+            return Err(format!("sou {:?} is not 1–{MAX_SOU_ID} letters and digits", self.sou));
+        }
+        for (k, n) in self.nodes.iter().enumerate() {
+            match n {
+                Some(Orientation::SouEuler { yaw, pitch, roll }) => {
+                    if !(0.0..=360.0).contains(yaw) || !(-90.0..=90.0).contains(pitch) || !(-180.0..=180.0).contains(roll) {
+                        return Err(format!("nodes[{k}]: angles ({yaw}, {pitch}, {roll}) out of range"));
+                    }
+                }
+                Some(Orientation::Quat { w, x, y, z }) => {
+                    let n = (w * w + x * x + y * y + z * z).sqrt();
+                    if !n.is_finite() || (n - 1.0).abs() > 0.01 {
+                        return Err(format!("nodes[{k}]: quaternion norm {n} is not 1"));
+                    }
+                }
+                None => {}
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sample::DeviceStamp;
+    use proptest::prelude::*;
+
+    pub(crate) fn example_v1() -> SouSample {
+        SouSample {
+            format: WIRE_VERSION,
+            sou: "N3".into(),
+            epoch: 1_765_000_000_000_000,
+            seq: 300,
+            t_us: 1_765_000_012_345_678,
+            device: None,
+            nodes: [
+                Some(Orientation::SouEuler { yaw: 359.99, pitch: -12.5, roll: 170.25 }),
+                Some(Orientation::SouEuler { yaw: 180.0, pitch: 0.0, roll: -0.5 }),
+            ],
+        }
+    }
+
+    pub(crate) fn example_v2() -> SouSample {
+        SouSample {
+            format: WIRE_VERSION,
+            sou: "N0".into(),
+            epoch: 1,
+            seq: 0,
+            t_us: 2,
+            device: Some(DeviceStamp { seq: 4_294_967_295, t_us: 4_294_967_296, flags: 0x0b }),
+            nodes: [None, Some(Orientation::Quat { w: 1.0, x: 0.0, y: 0.0, z: 0.0 })],
+        }
+    }
+
+    fn hex(b: &[u8]) -> String {
+        b.iter().map(|x| format!("{x:02x}")).collect()
+    }
+
+    fn unhex(s: &str) -> Vec<u8> {
+        let s: String = s.split_whitespace().collect();
+        (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()
+    }
+
+    /// The golden vectors of docs/wire.md, which the Python decoder and the firmware tests share.
+    fn golden() -> Vec<(String, String)> {
+        let text = include_str!("../../../docs/golden/sou_sample.txt");
+        text.lines()
+            .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+            .map(|l| {
+                let (name, h) = l.split_once(' ').expect("golden line: <name> <hex>");
+                (name.to_string(), h.trim().to_string())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn golden_vectors_are_pinned() {
+        let g = golden();
+        let find = |n: &str| g.iter().find(|(k, _)| k == n).map(|(_, h)| h.clone()).unwrap_or_else(|| panic!("no golden {n}"));
+        assert_eq!(hex(&encode(&example_v1())), find("v1_euler"));
+        assert_eq!(hex(&encode(&example_v2())), find("v2_quat_missing_node0"));
+        assert_eq!(decode::<SouSample>(&unhex(&find("v1_euler"))).unwrap(), example_v1());
+        assert_eq!(decode::<SouSample>(&unhex(&find("v2_quat_missing_node0"))).unwrap(), example_v2());
+    }
+
+    #[test]
+    fn strict_decoding() {
+        let mut b = encode(&example_v1());
+        assert_eq!(decode::<SouSample>(&[]), Err(DecodeError::Empty));
+        b.push(0);
+        assert_eq!(decode::<SouSample>(&b), Err(DecodeError::Trailing(1)));
+        b.pop();
+        b[0] = 9;
+        assert_eq!(decode::<SouSample>(&b), Err(DecodeError::Version { found: 9 }));
+        b[0] = WIRE_VERSION;
+        assert!(matches!(decode::<SouSample>(&b[..b.len() - 3]), Err(DecodeError::Malformed(_))));
+        let mut bad = example_v1();
+        bad.nodes[0] = Some(Orientation::SouEuler { yaw: 400.0, pitch: 0.0, roll: 0.0 });
+        assert!(matches!(decode::<SouSample>(&encode(&bad)), Err(DecodeError::Invalid(_))));
+        let mut bad = example_v1();
+        bad.sou = "N/3".into();
+        assert!(matches!(decode::<SouSample>(&encode(&bad)), Err(DecodeError::Invalid(_))));
+    }
+
+    proptest! {
+        #[test]
+        fn arbitrary_bytes_never_panic(b in proptest::collection::vec(any::<u8>(), 0..200)) {
+            let _ = decode::<SouSample>(&b);
+        }
+
+        #[test]
+        fn round_trip(seq in any::<u64>(), t in any::<u64>(), yaw in 0.0f64..=360.0, dseq in any::<u32>()) {
+            let mut s = example_v1();
+            s.seq = seq;
+            s.t_us = t;
+            s.nodes[1] = Some(Orientation::SouEuler { yaw, pitch: 1.0, roll: 2.0 });
+            s.device = Some(DeviceStamp { seq: dseq, t_us: t, flags: 3 });
+            prop_assert_eq!(decode::<SouSample>(&encode(&s)).unwrap(), s);
+        }
+    }
+
+    /// Prints the golden vectors (run with --ignored --nocapture to regenerate docs/golden).
+    #[test]
+    #[ignore]
+    fn print_golden() {
+        println!("v1_euler {}", hex(&encode(&example_v1())));
+        println!("v2_quat_missing_node0 {}", hex(&encode(&example_v2())));
+    }
+}

@@ -1,0 +1,108 @@
+//! The sample types that cross the network. Field order is the postcard layout: see `docs/wire.md`.
+//!
+//! Units and conventions, stated once:
+//! * times are **microseconds**: `t_us` is the bridge's arrival time (Unix µs, from a monotonic clock
+//!   anchored to UTC when the bridge started); `DeviceStamp::t_us` is the SOU's own `micros()` clock,
+//!   unwrapped to 64 bits by the bridge. The two clocks are never mixed.
+//! * [`Orientation::SouEuler`] holds the three angles exactly as a v1 line printed them, in degrees:
+//!   the Arduino MadgwickAHRS library's `getYaw()/getPitch()/getRoll()`, i.e. ZYX Euler angles of the
+//!   sensor → earth (NWU) rotation `R = Rz(yaw)·Ry(pitch)·Rx(roll)` **with yaw shifted by +180°** so it
+//!   spans [0, 360]; pitch ∈ [−90, 90], roll ∈ [−180, 180].
+//! * [`Orientation::Quat`] is the w-first unit quaternion of the same sensor → earth (NWU) rotation.
+//! * `nodes[0]` is node `<SOU>_0` (MPU-9250 at 0x68, AD0 → GND), `nodes[1]` is `<SOU>_1` (0x69).
+
+use serde::{Deserialize, Serialize};
+
+/// Version of every postcard payload defined here; the first byte of each payload.
+pub const WIRE_VERSION: u8 = 1;
+
+/// Longest SOU id accepted anywhere (bytes, ASCII letters and digits).
+pub const MAX_SOU_ID: usize = 16;
+
+/// One node's orientation as the SOU reported it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum Orientation {
+    /// Degrees as printed by a v1 line (yaw includes the +180° offset).
+    SouEuler { yaw: f64, pitch: f64, roll: f64 },
+    /// w-first unit quaternion, sensor → earth (NWU), from a v2 line.
+    Quat { w: f64, x: f64, y: f64, z: f64 },
+}
+
+/// The SOU's own stamp, present for v2 lines only.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DeviceStamp {
+    /// The SOU's line counter (wraps at 2³²).
+    pub seq: u32,
+    /// The SOU's `micros()` at the sample, unwrapped to 64 bits by the bridge.
+    pub t_us: u64,
+    /// Status bits from the line (see [`crate::line::flags`]).
+    pub flags: u8,
+}
+
+/// One accepted SOU line, time-stamped and numbered by the bridge. Published on
+/// [`crate::keys::sou`]; served again by [`crate::keys::bridge_history`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SouSample {
+    /// [`WIRE_VERSION`].
+    pub format: u8,
+    /// SOU id, e.g. `N3`.
+    pub sou: String,
+    /// The bridge run this sample belongs to (Unix µs at the bridge's start). `seq` restarts at 0 with
+    /// every new epoch.
+    pub epoch: u64,
+    /// Per-SOU sequence number assigned by the bridge: 0, 1, 2, … with no gap over accepted lines,
+    /// continuing across unplug/replug of the same SOU within one epoch.
+    pub seq: u64,
+    /// Arrival time at the bridge, Unix µs.
+    pub t_us: u64,
+    /// The device's own counter and clock (v2 lines only).
+    pub device: Option<DeviceStamp>,
+    /// `[<SOU>_0, <SOU>_1]`; `None` where the unit reported that sensor missing.
+    pub nodes: [Option<Orientation>; 2],
+}
+
+impl SouSample {
+    /// Arrival time in Unix milliseconds (the thesis's Table 4 time stamp).
+    pub fn t_ms(&self) -> u64 {
+        self.t_us / 1000
+    }
+}
+
+/// A request to the bridge's history queryable: the samples of one SOU with `from ≤ seq ≤ to`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SeqRange {
+    pub epoch: u64,
+    pub from: u64,
+    pub to: u64,
+}
+
+impl SeqRange {
+    /// As selector parameters: `epoch=E;from=A;to=B`.
+    pub fn to_parameters(&self) -> String {
+        format!("epoch={};from={};to={}", self.epoch, self.from, self.to)
+    }
+
+    /// Parses `epoch=E;from=A;to=B` (any order; `&` also accepted as a separator).
+    pub fn from_parameters(p: &str) -> Result<SeqRange, String> {
+        let (mut epoch, mut from, mut to) = (None, None, None);
+        for kv in p.split([';', '&']).filter(|s| !s.is_empty()) {
+            let (k, v) = kv.split_once('=').ok_or_else(|| format!("parameter {kv:?} is not key=value"))?;
+            let n: u64 = v.parse().map_err(|_| format!("parameter {k}: {v:?} is not an unsigned integer"))?;
+            match k {
+                "epoch" => epoch = Some(n),
+                "from" => from = Some(n),
+                "to" => to = Some(n),
+                _ => return Err(format!("unknown parameter {k:?} (expected epoch, from, to)")),
+            }
+        }
+        let r = SeqRange {
+            epoch: epoch.ok_or("missing parameter epoch")?,
+            from: from.ok_or("missing parameter from")?,
+            to: to.ok_or("missing parameter to")?,
+        };
+        if r.from > r.to {
+            return Err(format!("from {} > to {}", r.from, r.to));
+        }
+        Ok(r)
+    }
+}
