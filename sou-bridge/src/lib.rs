@@ -1,1 +1,185 @@
+//! `sou-bridge`: every SOU's serial stream becomes its own Zenoh key.
+//!
+//! ```text
+//!  /dev/ttyUSB* ──► port task (port.rs) ──► Hub (hub.rs) ──┬─► safety log thread (log.rs)
+//!   one per port    frame, parse, stamp     seq, history   └─► publisher thread (publish.rs)
+//!                                                              mocap/<rig>/sou/<SOU>
+//!  queryables (serve.rs): mocap/<rig>/bridge/{status,control,history/<SOU>}
+//!  liveliness: mocap/<rig>/alive/<SOU> while that SOU delivers valid lines
+//! ```
+//!
+//! `run` is the whole bridge; `main.rs` only parses flags and opens the session, so tests and
+//! benchmarks call `run` with their own session. `sim` is the SOU simulator behind `sou-sim`.
 
+pub mod clock;
+pub mod hub;
+pub mod log;
+pub mod port;
+pub mod publish;
+pub mod serve;
+pub mod sim;
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+use crate::clock::UtcClock;
+use crate::hub::Hub;
+use crate::port::{Origin, Outputs, PortSettings};
+use crate::serve::PortTable;
+
+/// The Zenoh version this build is pinned to (Cargo.toml: `zenoh = "=1.10.2"`).
+pub const ZENOH_VERSION: &str = "1.10.2";
+
+/// The default port globs: USB serial adapters (CH340/FTDI) and CDC-ACM boards.
+pub const DEFAULT_PORTS: [&str; 2] = ["/dev/ttyUSB*", "/dev/ttyACM*"];
+
+#[derive(Debug, Clone)]
+pub struct BridgeConfig {
+    pub rig: String,
+    /// Port paths or shell globs.
+    pub ports: Vec<String>,
+    pub baud: u32,
+    pub rescan: Duration,
+    pub log: Option<PathBuf>,
+    /// Zenoh cache per SOU, in samples.
+    pub cache_samples: usize,
+    pub heartbeat: Duration,
+    /// How long the history queryable keeps samples, and its cap per SOU.
+    pub history_for: Duration,
+    pub history_max: usize,
+    pub silence: Duration,
+    pub no_data_after: Duration,
+}
+
+impl BridgeConfig {
+    pub fn new(rig: &str) -> Self {
+        BridgeConfig {
+            rig: rig.to_string(),
+            ports: DEFAULT_PORTS.iter().map(|s| s.to_string()).collect(),
+            baud: 115_200,
+            rescan: Duration::from_secs(2),
+            log: None,
+            cache_samples: 60 * 120,
+            heartbeat: Duration::from_millis(500),
+            history_for: Duration::from_secs(300),
+            history_max: 300 * 250,
+            silence: Duration::from_secs(3),
+            no_data_after: Duration::from_secs(10),
+        }
+    }
+}
+
+fn is_glob(s: &str) -> bool {
+    s.contains(['*', '?', '['])
+}
+
+/// Runs the bridge until `shutdown` is cancelled, then flushes the log and undeclares everything.
+pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: CancellationToken) -> anyhow::Result<()> {
+    mocap_wire::keys::check_chunk("--rig", &config.rig).map_err(anyhow::Error::msg)?;
+    for p in &config.ports {
+        if is_glob(p) {
+            glob::Pattern::new(p).map_err(|e| anyhow::anyhow!("--port {p:?}: bad glob: {e}"))?;
+        }
+    }
+    let hub = Arc::new(Hub::new(config.rig.clone(), UtcClock::new(), config.history_for, config.history_max));
+    let (log, log_thread) = match &config.log {
+        Some(path) => {
+            let (tx, h) = log::start(path, hub.clone())?;
+            (Some(tx), Some(h))
+        }
+        None => (None, None),
+    };
+    let (pub_tx, pub_rx) = mpsc::channel(8192);
+    let pub_thread = publish::start(
+        session.clone(),
+        hub.clone(),
+        publish::PublishSettings { cache_samples: config.cache_samples, heartbeat: config.heartbeat },
+        pub_rx,
+    )?;
+    let out = Outputs { publish: pub_tx, log };
+    let ports: PortTable = Default::default();
+    let tasks = tokio_util::task::TaskTracker::new();
+    tasks.spawn(serve::serve_status(session.clone(), hub.clone(), shutdown.clone()));
+    tasks.spawn(serve::serve_control(session.clone(), hub.clone(), ports.clone(), shutdown.clone()));
+    tasks.spawn(serve::serve_history(session.clone(), hub.clone(), shutdown.clone()));
+    tracing::info!(
+        "sou-bridge {} rig {:?} epoch {} ports {:?}",
+        env!("CARGO_PKG_VERSION"),
+        config.rig,
+        hub.epoch(),
+        config.ports
+    );
+    let settings = PortSettings { baud: config.baud, silence: config.silence, no_data_after: config.no_data_after };
+    let mut scan = tokio::time::interval(config.rescan);
+    let mut warned_empty = false;
+    loop {
+        tokio::select! {
+            _ = shutdown.cancelled() => break,
+            _ = scan.tick() => {}
+        }
+        let wanted = expand(&config.ports);
+        let mut table = ports.lock().unwrap_or_else(|p| p.into_inner());
+        table.retain(|_, tx| !tx.is_closed());
+        if table.is_empty() && wanted.is_empty() && !warned_empty {
+            tracing::warn!("no serial port matches {:?} yet; rescanning every {:?}", config.ports, config.rescan);
+            warned_empty = true;
+        }
+        for (path, origin) in wanted {
+            if table.contains_key(&path) {
+                continue;
+            }
+            warned_empty = false;
+            let (tx, rx) = mpsc::channel(4);
+            table.insert(path.clone(), tx);
+            tasks.spawn(port::run_port(
+                path,
+                origin,
+                settings.clone(),
+                hub.clone(),
+                session.clone(),
+                out.clone(),
+                rx,
+                shutdown.clone(),
+            ));
+        }
+    }
+    tasks.close();
+    tasks.wait().await;
+    drop(out);
+    drop(ports);
+    let _ = tokio::task::spawn_blocking(move || {
+        let _ = pub_thread.join();
+        if let Some(h) = log_thread {
+            let _ = h.join();
+        }
+    })
+    .await;
+    tracing::info!("sou-bridge stopped");
+    Ok(())
+}
+
+/// The ports the configuration names now: explicit paths always, glob matches that exist.
+fn expand(patterns: &[String]) -> Vec<(PathBuf, Origin)> {
+    let mut seen = BTreeSet::new();
+    let mut out = Vec::new();
+    for p in patterns {
+        if is_glob(p) {
+            for path in glob::glob(p).into_iter().flatten().flatten() {
+                if seen.insert(path.clone()) {
+                    out.push((path, Origin::Glob));
+                }
+            }
+        } else {
+            let path = PathBuf::from(p);
+            if seen.insert(path.clone()) {
+                out.push((path, Origin::Explicit));
+            }
+        }
+    }
+    out
+}

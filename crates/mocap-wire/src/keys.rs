@@ -87,6 +87,13 @@ pub fn sou_of_key(key: &str) -> Option<&str> {
     (it.next()? == "sou").then_some(sou)
 }
 
+/// The SOU id at the end of a `mocap/<rig>/bridge/history/<SOU>` key.
+pub fn sou_of_history_key(key: &str) -> Option<&str> {
+    let mut it = key.rsplitn(3, '/');
+    let sou = it.next()?;
+    (it.next()? == "history" && !sou.contains('*')).then_some(sou)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -98,6 +105,8 @@ mod tests {
         assert_eq!(bridge_history("demo", "N3"), "mocap/demo/bridge/history/N3");
         assert_eq!(sou_of_key("mocap/demo/sou/N3"), Some("N3"));
         assert_eq!(sou_of_key("mocap/demo/alive/N3"), None);
+        assert_eq!(sou_of_history_key("mocap/demo/bridge/history/N3"), Some("N3"));
+        assert_eq!(sou_of_history_key("mocap/demo/bridge/history/*"), None);
     }
 
     #[test]

@@ -58,10 +58,12 @@ pub enum RejectReason {
     BadFrame,
     /// Bytes at the end of the stream with no newline (the unit was unplugged mid-line).
     Incomplete,
+    /// A valid line for an SOU that another port is already delivering (two units with one id).
+    DuplicateSou,
 }
 
 impl RejectReason {
-    pub const ALL: [RejectReason; 12] = [
+    pub const ALL: [RejectReason; 13] = [
         RejectReason::TooLong,
         RejectReason::NotText,
         RejectReason::Empty,
@@ -74,6 +76,7 @@ impl RejectReason {
         RejectReason::BadChecksum,
         RejectReason::BadFrame,
         RejectReason::Incomplete,
+        RejectReason::DuplicateSou,
     ];
 
     /// The snake_case name used in logs and in the bridge's status JSON.
@@ -91,6 +94,7 @@ impl RejectReason {
             RejectReason::BadChecksum => "bad_checksum",
             RejectReason::BadFrame => "bad_frame",
             RejectReason::Incomplete => "incomplete",
+            RejectReason::DuplicateSou => "duplicate_sou",
         }
     }
 

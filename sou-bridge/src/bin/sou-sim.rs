@@ -1,1 +1,119 @@
-fn main(){}
+//! `sou-sim`: simulated SOUs on pseudo-terminals, for running the bridge without hardware.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use clap::Parser;
+use sou_bridge::sim::{self, Faults, SimConfig, SimFormat};
+
+/// Creates N pseudo-terminal SOUs (DIR/ttySOU0..N-1) streaming a moving body, like real units.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Cli {
+    /// Number of SOUs (the default body has 6: N0..N5).
+    #[arg(long, default_value_t = 6)]
+    count: usize,
+    /// Directory for the ttySOU<i> links.
+    #[arg(long, default_value = "/tmp/sou-sim")]
+    dir: PathBuf,
+    /// Lines per second per SOU.
+    #[arg(long, default_value_t = 26.0)]
+    rate: f64,
+    /// Line format the simulated firmware prints.
+    #[arg(long, value_enum, default_value = "v1")]
+    format: SimFormat,
+    /// Faults to inject: garbage, torn, unplug (comma separated), all, none.
+    #[arg(long, default_value = "none")]
+    faults: Faults,
+    /// Seconds between unplugs (round robin over the units).
+    #[arg(long, default_value_t = 15.0)]
+    unplug_every: f64,
+    /// Seconds a unit stays unplugged.
+    #[arg(long, default_value_t = 2.0)]
+    unplug_for: f64,
+    /// Angle noise per sensor (degrees, standard deviation).
+    #[arg(long, default_value_t = 0.3)]
+    noise: f64,
+    /// Largest sensor mounting misalignment (degrees).
+    #[arg(long, default_value_t = 8.0)]
+    mounting: f64,
+    /// Seconds of start-up calibration before the first line.
+    #[arg(long, default_value_t = 0.5)]
+    boot: f64,
+    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Random seed (noise, jitter, faults).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Body model file (default: the thesis's 12-node body).
+    #[arg(long)]
+    body: Option<PathBuf>,
+    /// Write every valid line sent, with its send time in Unix µs, to FILE.
+    #[arg(long, value_name = "FILE")]
+    truth: Option<PathBuf>,
+}
+
+fn secs(name: &str, v: f64) -> anyhow::Result<Duration> {
+    Duration::try_from_secs_f64(v).map_err(|_| anyhow::anyhow!("--{name} {v}: must be a non-negative number of seconds"))
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    mocap_node::init_tracing();
+    let mut c = SimConfig::new(cli.count, cli.dir.clone());
+    c.rate = cli.rate;
+    c.format = cli.format;
+    c.faults = cli.faults;
+    c.unplug_every = secs("unplug-every", cli.unplug_every)?;
+    c.unplug_for = secs("unplug-for", cli.unplug_for)?;
+    c.noise_deg = cli.noise;
+    c.mounting_deg = cli.mounting;
+    c.boot = secs("boot", cli.boot)?;
+    c.duration = cli.duration.map(|d| secs("duration", d)).transpose()?;
+    c.seed = cli.seed;
+    c.truth = cli.truth.clone();
+    if let Some(b) = &cli.body {
+        c.body = mocap_body::Body::load(b)?;
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook_consts::SIGINT, signal_hook_consts::SIGTERM] {
+        let s = stop.clone();
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        unsafe { register(sig, s) }?;
+    }
+    eprintln!(
+        "sou-sim: {} SOUs at {} lines/s in {} (links {}/ttySOU0..{}), faults {:?}",
+        c.count,
+        c.rate,
+        c.dir.display(),
+        c.dir.display(),
+        c.count.saturating_sub(1),
+        c.faults
+    );
+    let reports = sim::run(c, stop)?;
+    println!("{}", serde_json::to_string(&reports)?);
+    Ok(())
+}
+
+mod signal_hook_consts {
+    pub const SIGINT: nix::sys::signal::Signal = nix::sys::signal::Signal::SIGINT;
+    pub const SIGTERM: nix::sys::signal::Signal = nix::sys::signal::Signal::SIGTERM;
+}
+
+static STOP: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+
+extern "C" fn on_signal(_: nix::libc::c_int) {
+    if let Some(s) = STOP.get() {
+        s.store(true, Ordering::Relaxed);
+    }
+}
+
+unsafe fn register(sig: nix::sys::signal::Signal, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+    use nix::sys::signal::{sigaction, SaFlags, SigAction, SigHandler, SigSet};
+    let _ = STOP.set(stop);
+    let action = SigAction::new(SigHandler::Handler(on_signal), SaFlags::empty(), SigSet::empty());
+    sigaction(sig, &action).map(|_| ()).map_err(|e| anyhow::anyhow!("installing a {sig} handler: {e}"))
+}

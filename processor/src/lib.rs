@@ -1,0 +1,29 @@
+//! mocap-process: the thesis's post-processing, quaternion-correct and fast.
+//!
+//! Stages, each usable on its own (the offline `run` chains them in this order):
+//! [`clean`] (thesis 6.3) → [`pipeline::quat_relative`] or [`pipeline::euler_relative`] (6.4) →
+//! [`tpose`] calibration → [`smooth`] (6.5–6.6) → resampling ([`interp`]) → Euler unwrap (6.8,
+//! [`interp::Unwrapper`]) → [`output`]. [`summary`] is the thesis's data summary (7.4.2),
+//! [`error_budget`] its Table 7, [`plot`] draws SVG figures, [`synth`] renders known truth for tests.
+//!
+//! Causal pieces work one sample at a time for live use: [`smooth::OneEuroRot`],
+//! [`tpose::Calibration::apply`], [`interp::Unwrapper`], [`interp::slerp`].
+//!
+//! Conventions are `mocap_body::rotation`'s: unit quaternions w-first mapping the segment frame to its
+//! parent's (the anchor's: to the world, NWU, or to the body frame after T-pose calibration), ZYX Euler
+//! angles in degrees.
+
+pub mod clean;
+pub mod error_budget;
+pub mod interp;
+pub mod output;
+pub mod pipeline;
+pub mod plot;
+pub mod smooth;
+pub mod summary;
+pub mod synth;
+pub mod tpose;
+
+pub use clean::{clean_bytes, clean_path, CleanOptions, Cleaned};
+pub use pipeline::{process, PipelineConfig, Processed, RelativeMode};
+pub use smooth::SmoothSpec;
