@@ -1,1 +1,196 @@
-fn main(){}
+//! Benchmarks and measurements (not timed tests). `cargo bench -p mocap-process --bench run -- MODE`:
+//!
+//! * `run` (default): renders one hour of 6 SOUs at ~26 Hz (≈561 k lines), runs the release binary
+//!   `mocap-process run FILE -o OUT` with default stages N times and prints the median wall time,
+//!   an in-process stage breakdown, and the thesis-style Python baseline (`benches/baseline.py`, run
+//!   with `$MOCAP_PYTHON` or `python3`, needs pandas + scipy) timed on the same file in the same run.
+//! * `smoothing`: mean error against truth of every smoothing option on the synthetic rig (how the
+//!   default was chosen).
+//! * `contrast`: mean error of `--relative euler` vs `quat` on compound arm motion.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use mocap_body::Body;
+use mocap_process::clean::{clean_bytes, CleanOptions};
+use mocap_process::pipeline::{process, PipelineConfig, Processed, Quiet, RelativeMode};
+use mocap_process::synth::{Synth, SynthConfig};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn hour_file(dir: &Path) -> PathBuf {
+    let path = dir.join("hour.csv");
+    if !path.exists() {
+        let s = Synth::new(Body::table1(), SynthConfig { seconds: 3600.0, seed: 42, ..Default::default() });
+        std::fs::write(&path, s.render()).expect("write the benchmark input");
+    }
+    path
+}
+
+fn bench_run(runs: usize) {
+    let dir = std::env::var_os("MOCAP_BENCH_DIR").map(PathBuf::from).unwrap_or_else(|| std::env::temp_dir().join("mocap-process-bench"));
+    std::fs::create_dir_all(&dir).expect("bench dir");
+    let input = hour_file(&dir);
+    let bytes = std::fs::metadata(&input).map(|m| m.len()).unwrap_or(0);
+    let lines = std::fs::read(&input).map(|d| d.iter().filter(|&&b| b == b'\n').count()).unwrap_or(0);
+    println!("input: {} ({lines} lines, {:.1} MB)", input.display(), bytes as f64 / 1e6);
+    let out = dir.join("out.csv");
+    let bin = env!("CARGO_BIN_EXE_mocap-process");
+    let mut times = Vec::new();
+    for _ in 0..runs {
+        let t = Instant::now();
+        let st = Command::new(bin).arg("run").arg(&input).arg("-o").arg(&out).status().expect("run the binary");
+        assert!(st.success(), "mocap-process run failed");
+        times.push(t.elapsed().as_secs_f64());
+    }
+    let rust = median(times.clone());
+    let rows = std::fs::read(&out).map(|d| d.iter().filter(|&&b| b == b'\n').count()).unwrap_or(0);
+    println!("mocap-process run (default stages, {runs} runs): median {rust:.3} s, min {:.3} s, max {:.3} s; {} output rows",
+        times.iter().cloned().fold(f64::INFINITY, f64::min), times.iter().cloned().fold(0.0, f64::max), rows.saturating_sub(1));
+
+    // Where the time goes, in process.
+    let t = Instant::now();
+    let data = std::fs::read(&input).unwrap();
+    let t_read = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let c = clean_bytes(&data, "hour.csv", &CleanOptions::default()).unwrap();
+    let t_clean = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let p = process(&c, &Body::table1(), &PipelineConfig::default(), &mut Quiet).unwrap();
+    let t_proc = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let mut sink = Vec::with_capacity(128 << 20);
+    mocap_process::output::write_csv(&p, &mut sink, &mut |_| {}).unwrap();
+    let t_fmt = t.elapsed().as_secs_f64();
+    println!("in process: read {t_read:.3} s, clean {t_clean:.3} s, relative+smooth+unwrap {t_proc:.3} s, format CSV {t_fmt:.3} s ({:.0} MB)", sink.len() as f64 / 1e6);
+    drop((c, p, sink, data));
+
+    // The thesis-style Python baseline on the same file, now.
+    let py = std::env::var("MOCAP_PYTHON").unwrap_or_else(|_| "python3".into());
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/baseline.py");
+    let py_out = dir.join("out-python.csv");
+    let mut ptimes = Vec::new();
+    let pruns = std::env::var("MOCAP_PY_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(3usize);
+    for _ in 0..pruns {
+        let t = Instant::now();
+        match Command::new(&py).arg(&script).arg(&input).arg(&py_out).status() {
+            Ok(st) if st.success() => ptimes.push(t.elapsed().as_secs_f64()),
+            Ok(st) => {
+                println!("python baseline failed ({st}); set MOCAP_PYTHON to a python with pandas and scipy");
+                break;
+            }
+            Err(e) => {
+                println!("python baseline not run: {py}: {e}");
+                break;
+            }
+        }
+    }
+    if !ptimes.is_empty() {
+        let p = median(ptimes.clone());
+        println!("python baseline (pandas+scipy: clean + relative + gaussian, {} runs): median {p:.3} s; ratio python/rust = {:.1}×", ptimes.len(), p / rust);
+    }
+}
+
+fn mean_error(s: &Synth, p: &Processed, t0_ms: f64, nodes: Option<&[&str]>) -> f64 {
+    let (mut sum, mut n) = (0.0, 0usize);
+    for (i, node) in p.nodes.iter().enumerate() {
+        if nodes.is_some_and(|ns| !ns.contains(&node.id.as_str())) {
+            continue;
+        }
+        for (t, q) in node.t_ms.iter().zip(&node.q) {
+            let ts = (t + t0_ms - s.config.start_ms) / 1000.0;
+            sum += q.angle_to(&s.truth(i, ts)).to_degrees();
+            n += 1;
+        }
+    }
+    sum / n as f64
+}
+
+fn run_synth(s: &Synth, cfg: &PipelineConfig) -> (Processed, f64) {
+    let text = s.render();
+    let c = clean_bytes(text.as_bytes(), "synth", &CleanOptions::default()).unwrap();
+    (process(&c, &s.body, cfg, &mut Quiet).unwrap(), c.t0_ms)
+}
+
+fn smoothing() {
+    let specs = [
+        "none",
+        "quat-gaussian:sigma=0.5",
+        "quat-gaussian:sigma=0.75",
+        "quat-gaussian:sigma=1",
+        "quat-gaussian:sigma=1.25",
+        "quat-gaussian:sigma=1.5",
+        "quat-gaussian:sigma=2",
+        "gaussian:sigma=1,1,1",
+        "gaussian:sigma=1.5,1.5,1.5",
+        "gaussian:sigma=3,3,3",
+        "fft:threshold=0.5,keep=0.3",
+        "fft:threshold=0.05,keep=0.3",
+        "one-euro:mincutoff=1,beta=0.5",
+        "one-euro:mincutoff=3,beta=0.5",
+        "one-euro:mincutoff=5,beta=0.5",
+        "one-euro:mincutoff=3,beta=2",
+        "one-euro:mincutoff=5,beta=2",
+    ];
+    let scenarios: [(&str, f64, f64); 4] = [
+        ("noise 0.3°, normal speed", 0.3, 1.0),
+        ("noise 1.0°, normal speed", 1.0, 1.0),
+        ("noise 0.3°, slow (×0.5)", 0.3, 0.5),
+        ("noise 1.0°, fast (×2)", 1.0, 2.0),
+    ];
+    print!("{:<32}", "mean error (°) vs truth");
+    for (name, ..) in &scenarios {
+        print!(" | {name:>26}");
+    }
+    println!(" | {:>8}", "average");
+    for spec in specs {
+        print!("{spec:<32}");
+        let mut acc = 0.0;
+        for (_, noise, speed) in &scenarios {
+            let mut e = 0.0;
+            for seed in 1..=3 {
+                let s = Synth::new(Body::table1(), SynthConfig { noise_deg: *noise, speed: *speed, seed, seconds: 60.0, ..Default::default() });
+                let cfg = PipelineConfig { tpose: Some((0.5, 2.5)), smooth: spec.parse().unwrap(), ..Default::default() };
+                let (p, t0) = run_synth(&s, &cfg);
+                e += mean_error(&s, &p, t0, None) / 3.0;
+            }
+            acc += e / scenarios.len() as f64;
+            print!(" | {e:>26.3}");
+        }
+        println!(" | {acc:>8.3}");
+    }
+}
+
+fn contrast() {
+    let arms = ["N1_0", "N1_1", "N2_0", "N2_1"];
+    for amp in [1.0, 1.4, 1.5, 2.0] {
+        let s = Synth::new(Body::table1(), SynthConfig { mounting_deg: 0.0, heading_deg: 0.0, amplitude: amp, seed: 7, ..Default::default() });
+        let q = run_synth(&s, &PipelineConfig { smooth: "none".parse().unwrap(), ..Default::default() });
+        let e = run_synth(&s, &PipelineConfig { relative: RelativeMode::Euler, smooth: "none".parse().unwrap(), ..Default::default() });
+        println!(
+            "amplitude ×{amp}: arm nodes mean error: euler {:.2}°, quat {:.2}°; all nodes: euler {:.2}°, quat {:.2}°",
+            mean_error(&s, &e.0, e.1, Some(&arms)),
+            mean_error(&s, &q.0, q.1, Some(&arms)),
+            mean_error(&s, &e.0, e.1, None),
+            mean_error(&s, &q.0, q.1, None)
+        );
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
+    let runs = std::env::var("MOCAP_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(7);
+    match args.first().map(String::as_str) {
+        None | Some("run") => bench_run(runs),
+        Some("smoothing") => smoothing(),
+        Some("contrast") => contrast(),
+        Some(other) => {
+            eprintln!("unknown mode {other:?}: run | smoothing | contrast");
+            std::process::exit(2);
+        }
+    }
+}

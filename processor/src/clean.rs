@@ -168,6 +168,48 @@ fn excerpt(line: &[u8]) -> String {
     s
 }
 
+fn sou_index(sous: &mut Vec<SouSeries>, id: &str) -> usize {
+    match sous.iter().position(|s| s.id == id) {
+        Some(i) => i,
+        None => {
+            sous.push(SouSeries { id: id.to_string(), ..Default::default() });
+            sous.len() - 1
+        }
+    }
+}
+
+/// The fast path for a valid v1 line (`SOU,y1,p1,r1,y2,p2,r2`): the same rules as
+/// [`mocap_wire::line::parse_line`] (numbers through its [`parse_decimal`]), without allocating.
+/// `None` for anything else; the caller then asks `parse_line` for the reason.
+pub fn fast_v1(rest: &[u8]) -> Option<(&str, [f64; 6])> {
+    if !rest.iter().all(|&b| (0x20..=0x7e).contains(&b)) {
+        return None;
+    }
+    let text = std::str::from_utf8(rest).ok()?;
+    let mut f = text.split(',');
+    let sou = f.next()?;
+    if sou.is_empty() || sou.len() > mocap_wire::sample::MAX_SOU_ID || !sou.bytes().all(|b| b.is_ascii_alphanumeric()) {
+        return None;
+    }
+    let mut a = [0.0; 6];
+    for (k, v) in a.iter_mut().enumerate() {
+        let x = parse_decimal(f.next()?).ok()?;
+        let ok = match k % 3 {
+            0 => (0.0..=360.0).contains(&x),
+            1 => (-90.0..=90.0).contains(&x),
+            _ => (-180.0..=180.0).contains(&x),
+        };
+        if !ok {
+            return None;
+        }
+        *v = x;
+    }
+    if f.next().is_some() {
+        return None;
+    }
+    Some((sou, a))
+}
+
 /// Natural order of SOU ids: letters, then the number (`N2` < `N10`), then the text.
 pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
     let split = |s: &str| {
@@ -246,38 +288,37 @@ pub fn clean_bytes_with_progress(
                 continue;
             }
         };
-        let parsed = match parse_line(&line[comma + 1..]) {
-            Ok(Some(p)) => p,
-            Ok(None) => {
-                drop(DropReason::Diagnostic);
-                continue;
+        let rest = &line[comma + 1..];
+        let (si, a) = match fast_v1(rest) {
+            Some((sou, a)) => {
+                let si = if last_sou < sous.len() && sous[last_sou].id == sou { last_sou } else { sou_index(&mut sous, sou) };
+                (si, a)
             }
-            Err(r) => {
-                drop(DropReason::Line(r));
-                continue;
-            }
-        };
-        if parsed.format != LineFormat::V1 {
-            drop(DropReason::NotV1);
-            continue;
-        }
-        let mut a = [0.0; 6];
-        for (k, n) in parsed.nodes.iter().enumerate() {
-            match n {
-                Some(Orientation::SouEuler { yaw, pitch, roll }) => a[3 * k..3 * k + 3].copy_from_slice(&[*yaw, *pitch, *roll]),
-                _ => unreachable!("a v1 line always carries two SOU Euler triples"),
-            }
-        }
-        let si = if last_sou < sous.len() && sous[last_sou].id == parsed.sou {
-            last_sou
-        } else {
-            match sous.iter().position(|s| s.id == parsed.sou) {
-                Some(i) => i,
-                None => {
-                    sous.push(SouSeries { id: parsed.sou.clone(), ..Default::default() });
-                    sous.len() - 1
+            // Not a plain valid v1 line: the wire crate decides, and names the reason.
+            None => match parse_line(rest) {
+                Ok(Some(p)) if p.format == LineFormat::V1 => {
+                    // Unreachable while `fast_v1` accepts every valid v1 line; kept as the reference.
+                    let mut a = [0.0; 6];
+                    for (k, n) in p.nodes.iter().enumerate() {
+                        if let Some(Orientation::SouEuler { yaw, pitch, roll }) = n {
+                            a[3 * k..3 * k + 3].copy_from_slice(&[*yaw, *pitch, *roll]);
+                        }
+                    }
+                    (sou_index(&mut sous, &p.sou), a)
                 }
-            }
+                Ok(Some(_)) => {
+                    drop(DropReason::NotV1);
+                    continue;
+                }
+                Ok(None) => {
+                    drop(DropReason::Diagnostic);
+                    continue;
+                }
+                Err(r) => {
+                    drop(DropReason::Line(r));
+                    continue;
+                }
+            },
         };
         last_sou = si;
         let s = &mut sous[si];
@@ -294,7 +335,7 @@ pub fn clean_bytes_with_progress(
                 return Err(CleanError::Backwards {
                     origin: origin.to_string(),
                     line: lineno,
-                    sou: parsed.sou,
+                    sou: s.id.clone(),
                     t,
                     prev,
                     prev_line: *s.line.last().unwrap_or(&0),

@@ -1,1 +1,289 @@
-fn main() {}
+//! `mocap-process`: the thesis's post-processing from the command line. See the README.
+
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use mocap_body::Body;
+use mocap_process::clean::{clean_bytes_with_progress, raw_path, CleanOptions, Cleaned};
+use mocap_process::error_budget::{error_budget, format_table, MADGWICK_DYNAMIC, MADGWICK_STATIC};
+use mocap_process::pipeline::{process, PipelineConfig, Progress, RelativeMode};
+use mocap_process::smooth::SmoothSpec;
+use mocap_process::{output, plot, summary};
+
+#[derive(Parser)]
+#[command(name = "mocap-process", version, about = "Post-processing of thesis-format SOU logs: clean, summarise, relative rotations, T-pose, smoothing, resampling")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// The thesis's data summary (time frame, SOUs, sample counts and intervals).
+    Summary {
+        #[command(flatten)]
+        input: InputArgs,
+    },
+    /// The offline pipeline: relative rotations, T-pose, smoothing, resampling, unwrap → CSV.
+    Run {
+        #[command(flatten)]
+        input: InputArgs,
+        #[command(flatten)]
+        pipe: PipeArgs,
+        /// Output CSV (`-` for stdout).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// The thesis's Table 7: chain length × per-axis sensor error (pitch, roll, yaw), static and dynamic.
+    ErrorBudget {
+        /// Body file (JSON, layout of crates/mocap-body/bodies/human12.json); default: the thesis's Table 1.
+        #[arg(long)]
+        body: Option<PathBuf>,
+        /// Static error per axis in degrees, PITCH,ROLL,YAW (default: Table 5, Madgwick).
+        #[arg(long = "static", value_parser = parse_triple)]
+        static_err: Option<[f64; 3]>,
+        /// Dynamic error per axis in degrees, PITCH,ROLL,YAW (default: Table 6, Madgwick).
+        #[arg(long = "dynamic", value_parser = parse_triple)]
+        dynamic_err: Option<[f64; 3]>,
+    },
+    /// SVG plots: raw vs processed per node and axis, amplitude spectra, per-SOU rates.
+    Plot {
+        #[command(flatten)]
+        input: InputArgs,
+        #[command(flatten)]
+        pipe: PipeArgs,
+        /// Output directory (created).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+}
+
+#[derive(Args)]
+struct InputArgs {
+    /// A thesis-format raw log (`t_ms,SOU,yaw1,pitch1,roll1,yaw2,pitch2,roll2`, header optional) or a
+    /// recorder session directory (its raw.csv is read).
+    input: PathBuf,
+    /// Drop the first N data lines (fixed-length cleaning; a header line is not counted).
+    #[arg(long, default_value_t = 0)]
+    skip_lines: usize,
+    /// Drop the first S seconds after the first clean sample.
+    #[arg(long, default_value_t = 0.0)]
+    skip_seconds: f64,
+    /// List every dropped line (line number and reason) on stderr.
+    #[arg(long)]
+    report: bool,
+    /// Drop a line older than its SOU's previous one instead of failing.
+    #[arg(long)]
+    drop_backwards: bool,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum RelArg {
+    Quat,
+    Euler,
+}
+
+#[derive(Args)]
+struct PipeArgs {
+    /// Body file (JSON); default: the thesis's Table 1.
+    #[arg(long)]
+    body: Option<PathBuf>,
+    /// quat: q_parent⁻¹⊗q_child, parent SLERP-interpolated at the child's stamp; euler: the thesis's
+    /// per-axis subtraction (wrong for compound rotations, for comparison).
+    #[arg(long, value_enum, default_value = "quat")]
+    relative: RelArg,
+    /// T-pose interval START:END in seconds (re-based time): calibrate sensor mountings.
+    #[arg(long, value_parser = parse_interval)]
+    tpose: Option<(f64, f64)>,
+    /// gaussian:sigma=SX,SY,SZ | fft:threshold=T,keep=K | quat-gaussian:sigma=S |
+    /// one-euro:mincutoff=F,beta=B[,dcutoff=D] | none. Sigmas in samples. Default: quat-gaussian:sigma=1
+    /// (with --relative euler: gaussian:sigma=1).
+    #[arg(long)]
+    smooth: Option<SmoothSpec>,
+    /// Resample every node to a uniform clock at HZ (SLERP).
+    #[arg(long)]
+    rate: Option<f64>,
+}
+
+fn parse_triple(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>().map_err(|_| format!("{x:?} is not a number"))).collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        [a, b, c] if v.iter().all(|x| x.is_finite() && *x >= 0.0) => Ok([*a, *b, *c]),
+        _ => Err(format!("{s:?}: want three finite numbers ≥ 0, PITCH,ROLL,YAW")),
+    }
+}
+
+fn parse_interval(s: &str) -> Result<(f64, f64), String> {
+    let (a, b) = s.split_once(':').ok_or_else(|| format!("{s:?}: want START:END in seconds"))?;
+    let p = |x: &str| x.trim().parse::<f64>().map_err(|_| format!("{x:?} is not a number of seconds"));
+    let (a, b) = (p(a)?, p(b)?);
+    if !(a.is_finite() && b.is_finite() && 0.0 <= a && a <= b) {
+        return Err(format!("{s:?}: need 0 ≤ START ≤ END"));
+    }
+    Ok((a, b))
+}
+
+/// A progress bar on stderr, only when both stdout and stderr are terminals.
+struct Bar(Option<indicatif::ProgressBar>);
+
+impl Bar {
+    fn new() -> Bar {
+        let on = std::io::stderr().is_terminal() && std::io::stdout().is_terminal();
+        Bar(on.then(|| {
+            let b = indicatif::ProgressBar::new(0);
+            b.set_style(
+                indicatif::ProgressStyle::with_template("{msg:>9} [{bar:40}] {pos}/{len} ({elapsed})")
+                    .expect("the template is valid")
+                    .progress_chars("=> "),
+            );
+            b
+        }))
+    }
+    fn finish(&self) {
+        if let Some(b) = &self.0 {
+            b.finish_and_clear();
+        }
+    }
+}
+
+impl Progress for Bar {
+    fn stage(&mut self, name: &str, total: u64) {
+        if let Some(b) = &self.0 {
+            b.set_message(name.to_string());
+            b.set_length(total);
+            b.set_position(0);
+        }
+    }
+    fn advance(&mut self, n: u64) {
+        if let Some(b) = &self.0 {
+            b.inc(n);
+        }
+    }
+}
+
+fn load(input: &InputArgs, bar: &mut Bar) -> Result<Cleaned> {
+    let path = raw_path(&input.input);
+    let origin = path.display().to_string();
+    let data = std::fs::read(&path).with_context(|| format!("{origin}: cannot read"))?;
+    let opts = CleanOptions { skip_lines: input.skip_lines, skip_seconds: input.skip_seconds, drop_backwards: input.drop_backwards };
+    bar.stage("clean", data.len() as u64);
+    let mut done = 0u64;
+    let cleaned = clean_bytes_with_progress(&data, &origin, &opts, &mut |pos| {
+        bar.advance(pos as u64 - done);
+        done = pos as u64;
+    });
+    // Report dropped lines even when cleaning fails afterwards.
+    let cleaned = cleaned?;
+    if input.report {
+        bar.finish();
+        eprint!("{}", cleaned.report());
+    } else if !cleaned.dropped.is_empty() {
+        eprintln!("mocap-process: {origin}: {} lines dropped (list them with --report)", cleaned.dropped.len());
+    }
+    Ok(cleaned)
+}
+
+fn body(path: &Option<PathBuf>) -> Result<Body> {
+    Ok(match path {
+        Some(p) => Body::load(p)?,
+        None => Body::table1(),
+    })
+}
+
+fn config(p: &PipeArgs, keep_raw: bool) -> PipelineConfig {
+    let relative = match p.relative {
+        RelArg::Quat => RelativeMode::Quat,
+        RelArg::Euler => RelativeMode::Euler,
+    };
+    let smooth = p.smooth.clone().unwrap_or_else(|| match (relative, SmoothSpec::default_spec()) {
+        (RelativeMode::Euler, SmoothSpec::QuatGaussian { sigma }) => SmoothSpec::Gaussian { x: sigma, y: sigma, z: sigma },
+        (_, s) => s,
+    });
+    PipelineConfig { relative, tpose: p.tpose, smooth, rate: p.rate, keep_raw }
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("mocap-process: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+
+fn run(cli: Cli) -> Result<()> {
+    let mut bar = Bar::new();
+    match cli.cmd {
+        Cmd::Summary { input } => {
+            let c = load(&input, &mut bar)?;
+            bar.finish();
+            print!("{}", summary::summarize(&c));
+        }
+        Cmd::Run { input, pipe, output: out } => {
+            let b = body(&pipe.body)?;
+            let cfg = config(&pipe, false);
+            let c = load(&input, &mut bar)?;
+            let p = process(&c, &b, &cfg, &mut bar)?;
+            warn_ignored(&p.ignored_sous, &c.origin);
+            warn_spread(&p, &b);
+            let rows: u64 = p.nodes.iter().map(|n| n.t_ms.len() as u64).sum();
+            bar.stage("write", rows);
+            let mut last = 0u64;
+            let mut tick = |k: u64| {
+                bar.advance(k - last);
+                last = k;
+            };
+            if out.as_os_str() == "-" {
+                let stdout = std::io::stdout();
+                let mut w = stdout.lock();
+                output::write_csv(&p, &mut w, &mut tick).context("writing stdout")?;
+            } else {
+                let mut f = std::io::BufWriter::new(std::fs::File::create(&out).with_context(|| format!("{}: cannot create", out.display()))?);
+                output::write_csv(&p, &mut f, &mut tick).with_context(|| format!("{}: cannot write", out.display()))?;
+                f.flush()?;
+            }
+            bar.finish();
+        }
+        Cmd::ErrorBudget { body: bp, static_err, dynamic_err } => {
+            let b = body(&bp)?;
+            let rows = error_budget(&b, static_err.unwrap_or(MADGWICK_STATIC), dynamic_err.unwrap_or(MADGWICK_DYNAMIC));
+            print!("{}", format_table(&rows));
+        }
+        Cmd::Plot { input, pipe, output: dir } => {
+            let b = body(&pipe.body)?;
+            let cfg = config(&pipe, true);
+            let c = load(&input, &mut bar)?;
+            let p = process(&c, &b, &cfg, &mut bar)?;
+            bar.finish();
+            warn_ignored(&p.ignored_sous, &c.origin);
+            let files = plot::plot_all(&c, &p, &dir).with_context(|| format!("{}: cannot write plots", dir.display()))?;
+            eprintln!("mocap-process: wrote {} SVG files and index.html to {}", files, dir.display());
+        }
+    }
+    Ok(())
+}
+
+fn warn_ignored(ignored: &[String], origin: &str) {
+    if !ignored.is_empty() {
+        eprintln!("mocap-process: warning: {origin}: SOUs {ignored:?} are not in the body and were ignored");
+    }
+}
+
+fn warn_spread(p: &mocap_process::Processed, b: &Body) {
+    if let Some(cal) = &p.calibration {
+        for (i, s) in cal.spread_deg.iter().enumerate() {
+            if *s > 10.0 {
+                eprintln!(
+                    "mocap-process: warning: node {} moved {s:.1}° during --tpose: the wearer was not still, calibration is doubtful",
+                    b.nodes()[i].id
+                );
+            }
+        }
+    }
+}
+

@@ -13,92 +13,100 @@ use crate::pipeline::Processed;
 /// The output header line.
 pub const HEADER: &str = "t_ms,node,parent,qw,qx,qy,qz,yaw,pitch,roll";
 
-/// Appends `v` with exactly `dec` decimals (rounded half away from zero), never `-0`.
+/// Appends `v` with exactly `dec` decimals (≤ 9; rounded half away from zero), never `-0`.
 pub fn push_fixed(buf: &mut Vec<u8>, v: f64, dec: u32) {
-    let scale = 10f64.powi(dec as i32);
-    let scaled = (v * scale).round();
+    const POW: [f64; 10] = [1.0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9];
+    let dec = dec.min(9);
+    let scaled = (v * POW[dec as usize]).round();
     if !scaled.is_finite() || scaled.abs() >= 9.0e15 {
         // Out of the fast path's range: the standard formatter (never reached by angles or stamps).
         buf.extend_from_slice(format!("{v:.*}", dec as usize).as_bytes());
         return;
     }
-    let mut m = scaled as i64;
-    if m < 0 {
-        buf.push(b'-');
-        m = -m;
-    }
-    let p = 10u64.pow(dec);
-    let (int, frac) = ((m as u64) / p, (m as u64) % p);
-    push_u64(buf, int);
-    if dec > 0 {
-        buf.push(b'.');
-        let mut digits = [b'0'; 20];
-        let mut f = frac;
-        for k in (0..dec as usize).rev() {
-            digits[k] = b'0' + (f % 10) as u8;
-            f /= 10;
-        }
-        buf.extend_from_slice(&digits[..dec as usize]);
-    }
-}
-
-fn push_u64(buf: &mut Vec<u8>, mut v: u64) {
-    let mut d = [0u8; 20];
+    let neg = scaled < 0.0;
+    let mut m = scaled.abs() as u64;
+    // Digits from the right into a small array, then byte pushes (no memcpy call per number).
+    let mut d = [0u8; 24];
     let mut i = d.len();
+    for _ in 0..dec {
+        i -= 1;
+        d[i] = b'0' + (m % 10) as u8;
+        m /= 10;
+    }
+    if dec > 0 {
+        i -= 1;
+        d[i] = b'.';
+    }
     loop {
         i -= 1;
-        d[i] = b'0' + (v % 10) as u8;
-        v /= 10;
-        if v == 0 {
+        d[i] = b'0' + (m % 10) as u8;
+        m /= 10;
+        if m == 0 {
             break;
         }
     }
-    buf.extend_from_slice(&d[i..]);
+    if neg {
+        i -= 1;
+        d[i] = b'-';
+    }
+    for &b in &d[i..] {
+        buf.push(b);
+    }
 }
 
 /// Writes the output CSV, calling `progress(rows)` every few thousand rows.
 pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)) -> io::Result<()> {
-    // Row order: by time, then node order. Each node's series is already sorted, so sort a compact key.
-    let total: usize = p.nodes.iter().map(|n| n.t_ms.len()).sum();
-    let mut order: Vec<(f64, u32, u32)> = Vec::with_capacity(total);
-    for (i, n) in p.nodes.iter().enumerate() {
-        order.extend(n.t_ms.iter().enumerate().map(|(j, &t)| (t, i as u32, j as u32)));
-    }
-    order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    // Row order: by time, then node order. Each node's series is sorted: merge them.
     let names: Vec<(Vec<u8>, Vec<u8>)> = p
         .nodes
         .iter()
         .map(|n| (n.id.as_bytes().to_vec(), n.parent.as_deref().unwrap_or("").as_bytes().to_vec()))
         .collect();
+    let mut next = vec![0usize; p.nodes.len()];
     let mut buf: Vec<u8> = Vec::with_capacity(1 << 20);
+    let mut row: Vec<u8> = Vec::with_capacity(256);
     buf.extend_from_slice(HEADER.as_bytes());
     buf.push(b'\n');
-    for (k, &(t, i, j)) in order.iter().enumerate() {
-        let n = &p.nodes[i as usize];
-        let j = j as usize;
-        push_fixed(&mut buf, t, 3);
-        buf.push(b',');
-        buf.extend_from_slice(&names[i as usize].0);
-        buf.push(b',');
-        buf.extend_from_slice(&names[i as usize].1);
+    let mut rows = 0u64;
+    loop {
+        let mut best: Option<(usize, f64)> = None;
+        for (i, n) in p.nodes.iter().enumerate() {
+            if let Some(&t) = n.t_ms.get(next[i]) {
+                if best.map_or(true, |(_, bt)| t < bt) {
+                    best = Some((i, t));
+                }
+            }
+        }
+        let Some((i, t)) = best else { break };
+        let j = next[i];
+        next[i] += 1;
+        let n = &p.nodes[i];
+        row.clear();
+        push_fixed(&mut row, t, 3);
+        row.push(b',');
+        row.extend_from_slice(&names[i].0);
+        row.push(b',');
+        row.extend_from_slice(&names[i].1);
         let q = n.q[j].quaternion();
         for v in [q.w, q.i, q.j, q.k] {
-            buf.push(b',');
-            push_fixed(&mut buf, v, 7);
+            row.push(b',');
+            push_fixed(&mut row, v, 7);
         }
         for v in n.euler[j] {
-            buf.push(b',');
-            push_fixed(&mut buf, v, 4);
+            row.push(b',');
+            push_fixed(&mut row, v, 4);
         }
-        buf.push(b'\n');
-        if buf.len() > (1 << 20) - 256 {
+        row.push(b'\n');
+        buf.extend_from_slice(&row);
+        rows += 1;
+        if buf.len() > (1 << 20) - 512 {
             w.write_all(&buf)?;
             buf.clear();
-            progress(k as u64);
+            progress(rows);
         }
     }
     w.write_all(&buf)?;
-    progress(order.len() as u64);
+    progress(rows);
     w.flush()
 }
 

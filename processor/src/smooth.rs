@@ -30,7 +30,7 @@ pub enum SmoothSpec {
 
 impl SmoothSpec {
     /// The default: chosen by measured accuracy on the synthetic truth data (see the README).
-    pub const DEFAULT: &'static str = "quat-gaussian:sigma=1.5";
+    pub const DEFAULT: &'static str = "quat-gaussian:sigma=1";
 
     pub fn default_spec() -> SmoothSpec {
         SmoothSpec::from_str(Self::DEFAULT).expect("the default smoothing spec parses")

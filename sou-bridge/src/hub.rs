@@ -25,6 +25,8 @@ pub enum PortState {
     /// Open for a while but no valid SOU line yet.
     NoValidData,
     Closed,
+    /// A glob match whose device node disappeared.
+    Gone,
 }
 
 impl PortState {
@@ -34,6 +36,7 @@ impl PortState {
             PortState::Open => "open",
             PortState::NoValidData => "no_valid_data",
             PortState::Closed => "closed",
+            PortState::Gone => "gone",
         }
     }
 }
@@ -166,10 +169,12 @@ impl Hub {
         }
     }
 
-    /// Forgets a port that has gone away for good (a glob match that vanished).
-    pub fn port_removed(&self, port: &str) {
+    /// A glob match whose device node vanished; its counters stay in the report.
+    pub fn port_gone(&self, port: &str) {
         self.port_closed(port, None);
-        self.lock().ports.remove(port);
+        if let Some(p) = self.lock().ports.get_mut(port) {
+            p.state = PortState::Gone;
+        }
     }
 
     pub fn rejected(&self, port: &str, reason: RejectReason) {

@@ -46,8 +46,12 @@ fn secs(name: &str, v: f64) -> anyhow::Result<Duration> {
     Duration::try_from_secs_f64(v).map_err(|_| anyhow::anyhow!("--{name} {v}: must be a non-negative number of seconds"))
 }
 
+fn main() -> std::process::ExitCode {
+    mocap_node::exit_code(real_main())
+}
+
 #[tokio::main]
-async fn main() -> anyhow::Result<()> {
+async fn real_main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     mocap_node::init_tracing();
     let rig = cli.rig.clone().unwrap_or_else(|| mocap_wire::keys::sanitize_chunk(&mocap_node::host_name()));
@@ -67,8 +71,5 @@ async fn main() -> anyhow::Result<()> {
     let session = cli.zenoh.open().await?;
     let result = sou_bridge::run(config, session.clone(), shutdown).await;
     let _ = session.close().await;
-    if let Err(e) = &result {
-        tracing::error!("{e:#}");
-    }
     result
 }

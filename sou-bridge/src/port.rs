@@ -99,7 +99,7 @@ pub async fn run_port(
         }
         if origin == Origin::Glob && !path.exists() {
             tracing::info!("{name}: gone");
-            hub.port_removed(&name);
+            hub.port_gone(&name);
             return;
         }
         match tokio_serial::new(name.clone(), settings.baud).open_native_async() {

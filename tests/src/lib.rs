@@ -1,1 +1,178 @@
-//! End-to-end tests live in tests/tests/; this library only holds shared helpers.
+//! Helpers for the workspace's end-to-end tests (tests/tests/e2e): find the real binaries, run them
+//! as child processes that are always cleaned up, open a Zenoh session on loopback, make ptys.
+
+use std::os::fd::OwnedFd;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The path of a workspace binary built next to this test executable (`cargo test --workspace`
+/// builds every binary before running tests).
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("current_exe");
+    // target/<profile>/deps/e2e-xxxx → target/<profile>/<name>
+    let dir = exe.parent().and_then(Path::parent).expect("target dir");
+    let p = dir.join(name);
+    assert!(
+        p.exists(),
+        "{} is not built: run the tests with `cargo test --workspace` (or `cargo build --workspace --bins` first)",
+        p.display()
+    );
+    p
+}
+
+/// A child process that is stopped (SIGTERM, then SIGKILL) when dropped, with its stderr in a file.
+pub struct Proc {
+    pub child: std::process::Child,
+    pub name: String,
+    pub stderr: PathBuf,
+}
+
+impl Proc {
+    /// Starts `bin(name)` with `args`; stdout is piped (read it with [`Proc::wait_output`]).
+    pub fn start(name: &str, args: &[&str], log_dir: &Path) -> Proc {
+        let stderr = log_dir.join(format!("{name}-{}.stderr", std::process::id()));
+        let stderr = unique(&stderr);
+        let err = std::fs::File::create(&stderr).expect("stderr file");
+        let child = Command::new(bin(name))
+            .args(args)
+            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()))
+            .env_remove("RUST_BACKTRACE")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(err)
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        Proc { child, name: name.into(), stderr }
+    }
+
+    pub fn signal(&self, sig: nix::sys::signal::Signal) {
+        let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.child.id() as i32), sig);
+    }
+
+    /// Sends SIGINT and waits (up to `within`) for the exit; returns (success, stdout).
+    pub fn interrupt(mut self, within: Duration) -> (bool, String) {
+        self.signal(nix::sys::signal::Signal::SIGINT);
+        self.wait_output(within)
+    }
+
+    /// Waits for the process to exit on its own (up to `within`; then kills it).
+    pub fn wait_output(&mut self, within: Duration) -> (bool, String) {
+        let deadline = Instant::now() + within;
+        loop {
+            match self.child.try_wait() {
+                Ok(Some(status)) => {
+                    let mut out = String::new();
+                    if let Some(mut o) = self.child.stdout.take() {
+                        use std::io::Read;
+                        let _ = o.read_to_string(&mut out);
+                    }
+                    return (status.success(), out);
+                }
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+                _ => {
+                    let _ = self.child.kill();
+                    let _ = self.child.wait();
+                    return (false, String::new());
+                }
+            }
+        }
+    }
+
+    pub fn stderr_text(&self) -> String {
+        std::fs::read_to_string(&self.stderr).unwrap_or_default()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            self.signal(nix::sys::signal::Signal::SIGTERM);
+            let deadline = Instant::now() + Duration::from_secs(3);
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = self.child.try_wait() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn unique(p: &Path) -> PathBuf {
+    let mut n = 0;
+    loop {
+        let c = if n == 0 { p.to_path_buf() } else { p.with_extension(format!("{n}.stderr")) };
+        if !c.exists() {
+            return c;
+        }
+        n += 1;
+    }
+}
+
+/// A Zenoh peer on loopback (multicast scouting off, an ephemeral port) and the locator others
+/// connect to.
+pub async fn loopback_session() -> (zenoh::Session, String) {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"peer\"").unwrap();
+    c.insert_json5("listen/endpoints", "[\"tcp/127.0.0.1:0\"]").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let s = zenoh::open(c).await.expect("zenoh session");
+    let loc = s.info().locators().await.into_iter().next().expect("a listening locator").to_string();
+    (s, loc)
+}
+
+/// Queries `key` once and returns the first reply's payload as JSON (None if nobody answered).
+pub async fn query_json(session: &zenoh::Session, key: &str, payload: Option<&str>) -> Option<serde_json::Value> {
+    let mut get = session.get(key).timeout(Duration::from_secs(2));
+    if let Some(p) = payload {
+        get = get.payload(p.to_string());
+    }
+    let replies = get.await.ok()?;
+    let reply = replies.recv_async().await.ok()?;
+    let bytes = match reply.result() {
+        Ok(s) => s.payload().to_bytes().to_vec(),
+        Err(e) => e.payload().to_bytes().to_vec(),
+    };
+    serde_json::from_slice(&bytes).ok()
+}
+
+/// Polls `f` every 50 ms until it returns `Some` or `within` passes.
+pub async fn eventually<T, F, Fut>(within: Duration, mut f: F) -> Option<T>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Option<T>>,
+{
+    let deadline = Instant::now() + within;
+    loop {
+        if let Some(v) = f().await {
+            return Some(v);
+        }
+        if Instant::now() >= deadline {
+            return None;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// A raw pseudo-terminal whose slave is linked at `link`: write into `master` to play a device.
+pub struct TestPty {
+    pub master: std::fs::File,
+    pub slave_path: PathBuf,
+}
+
+pub fn test_pty(link: &Path) -> TestPty {
+    use nix::sys::termios;
+    let pair = nix::pty::openpty(None, None).expect("openpty");
+    let slave: OwnedFd = pair.slave;
+    let mut t = termios::tcgetattr(&slave).expect("tcgetattr");
+    termios::cfmakeraw(&mut t);
+    termios::tcsetattr(&slave, termios::SetArg::TCSANOW, &t).expect("tcsetattr");
+    let slave_path = nix::unistd::ttyname(&slave).expect("ttyname");
+    drop(slave);
+    let _ = std::fs::remove_file(link);
+    std::os::unix::fs::symlink(&slave_path, link).expect("symlink");
+    TestPty { master: std::fs::File::from(pair.master), slave_path }
+}

@@ -477,3 +477,233 @@ fn xio_marg<T: Real>(q: Quat<T>, g: Vec3<T>, acc: Vec3<T>, mag: Vec3<T>, beta: T
     apply_step(&mut qd, [s0, s1, s2, s3], beta);
     integrate(q, qd, dt)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::quat::Quat;
+
+    /// Tiny deterministic generator for test vectors.
+    struct Lcg(u64);
+    impl Lcg {
+        fn f(&mut self) -> f64 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        }
+        fn v(&mut self, s: f64) -> Vec3<f64> {
+            [self.f() * s, self.f() * s, self.f() * s]
+        }
+        fn q(&mut self) -> Quat<f64> {
+            Quat::new(self.f(), self.f(), self.f(), self.f()).normalized().unwrap()
+        }
+    }
+
+    fn close(a: Quat<f64>, b: Quat<f64>, tol: f64) -> bool {
+        (a.w - b.w).abs() <= tol && (a.x - b.x).abs() <= tol && (a.y - b.y).abs() <= tol && (a.z - b.z).abs() <= tol
+    }
+
+    #[test]
+    fn xio_marg_is_the_report_gradient_with_half_the_field() {
+        // Independent check of the transcription: x-io's s = Jᵀf of the report with b/2.
+        let mut r = Lcg(11);
+        for _ in 0..500 {
+            let (q, g, a, m) = (r.q(), r.v(3.0), r.v(10.0), r.v(50.0));
+            let beta = 0.3;
+            let x = xio_marg(q, g, a, m, beta, 0.01);
+            let p = paper_marg_scaled(q, g, a, m, beta, 0.01, 0.5);
+            assert!(close(x, p, 1e-12), "{x:?} vs {p:?}");
+            // and the report's own field differs (the quirk matters)
+            let full = paper_marg(q, g, a, m, beta, 0.01);
+            assert!(!close(x, full, 1e-9));
+        }
+    }
+
+    #[test]
+    fn xio_imu_is_the_report_imu_update() {
+        let mut r = Lcg(12);
+        for _ in 0..500 {
+            let (q, g, a) = (r.q(), r.v(3.0), r.v(10.0));
+            let x = xio_imu(q, g, a, 0.2, 0.01);
+            let p = paper_imu(q, g, a, 0.2, 0.01);
+            assert!(close(x, p, 1e-12), "{x:?} vs {p:?}");
+        }
+    }
+
+    #[test]
+    fn f32_tracks_f64() {
+        let mut r = Lcg(13);
+        for mode in [Mode::Paper, Mode::Xio] {
+            let mut a = Madgwick::<f64>::new(0.1, mode);
+            let mut b = Madgwick::<f32>::new(0.1, mode);
+            for _ in 0..2000 {
+                let (g, acc, m) = (r.v(1.0), r.v(10.0), r.v(50.0));
+                let c = |v: Vec3<f64>| [v[0] as f32, v[1] as f32, v[2] as f32];
+                a.update_marg(g, acc, m, 0.01);
+                b.update_marg(c(g), c(acc), c(m), 0.01);
+            }
+            let d = a.quaternion().angle_to(b.quaternion().cast());
+            assert!(d < 1e-3, "{mode:?}: {d}");
+        }
+    }
+
+    const G: Vec3<f64> = [0.1, -0.2, 0.3];
+    const A: Vec3<f64> = [0.5, 0.2, 9.7];
+    const M: Vec3<f64> = [20.0, 3.0, -40.0];
+
+    fn start(mode: Mode) -> Madgwick<f64> {
+        Madgwick::with_quaternion(0.1, mode, Quat::from_euler_zyx(0.2, -0.3, 1.0))
+    }
+
+    #[test]
+    fn bad_acc_falls_back_to_gyro_only() {
+        for mode in [Mode::Paper, Mode::Xio] {
+            let mut reference = start(mode);
+            reference.set_beta(0.0);
+            reference.update_imu(G, A, 0.01); // β = 0: pure gyro integration
+            for bad in [[0.0, 0.0, 0.0], [f64::NAN, 0.0, 9.8], [f64::INFINITY, 0.0, 0.0], [1e200, 1e200, 0.0]] {
+                for with_mag in [false, true] {
+                    let mut f = start(mode);
+                    let k = if with_mag { f.update_marg(G, bad, M, 0.01) } else { f.update_imu(G, bad, 0.01) };
+                    assert_eq!(k, UpdateKind::GyroOnly, "{mode:?} {bad:?}");
+                    assert!(close(f.quaternion(), reference.quaternion(), 1e-15));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bad_mag_falls_back_to_imu() {
+        for mode in [Mode::Paper, Mode::Xio] {
+            let mut reference = start(mode);
+            assert_eq!(reference.update_imu(G, A, 0.01), UpdateKind::Imu);
+            for bad in [[0.0, 0.0, 0.0], [0.0, f64::NAN, 0.0], [0.0, 0.0, f64::NEG_INFINITY], [1e300, 0.0, 0.0]] {
+                let mut f = start(mode);
+                assert_eq!(f.update_marg(G, A, bad, 0.01), UpdateKind::Imu);
+                assert_eq!(f.quaternion(), reference.quaternion());
+            }
+            let mut f = start(mode);
+            assert_eq!(f.update(G, A, None, 0.01), UpdateKind::Imu);
+            assert_eq!(f.update(G, A, Some(M), 0.01), UpdateKind::Marg);
+        }
+    }
+
+    #[test]
+    fn bad_gyro_and_dt_skip_the_sample() {
+        for mode in [Mode::Paper, Mode::Xio] {
+            let f0 = start(mode);
+            for (g, dt, why) in [
+                ([f64::NAN, 0.0, 0.0], 0.01, Skip::BadGyro),
+                ([0.0, f64::INFINITY, 0.0], 0.01, Skip::BadGyro),
+                (G, 0.0, Skip::BadDt),
+                (G, -0.01, Skip::BadDt),
+                (G, f64::NAN, Skip::BadDt),
+            ] {
+                let mut f = f0.clone();
+                assert_eq!(f.update_marg(g, A, M, dt), UpdateKind::Skipped(why));
+                assert_eq!(f.update_imu(g, A, dt), UpdateKind::Skipped(why));
+                assert_eq!(f.quaternion(), f0.quaternion());
+            }
+        }
+    }
+
+    #[test]
+    fn huge_dt_is_clamped_to_max_dt() {
+        for mode in [Mode::Paper, Mode::Xio] {
+            let mut a = start(mode);
+            let mut b = start(mode);
+            let mut c = start(mode);
+            a.update_marg(G, A, M, 1e6);
+            b.update_marg(G, A, M, DEFAULT_MAX_DT);
+            c.update_marg(G, A, M, f64::INFINITY);
+            assert_eq!(a.quaternion(), b.quaternion());
+            assert_eq!(c.quaternion(), b.quaternion());
+            let mut d = start(mode);
+            d.set_max_dt(0.05);
+            let mut e = start(mode);
+            d.update_imu(G, A, 3.0);
+            e.update_imu(G, A, 0.05);
+            assert_eq!(d.quaternion(), e.quaternion());
+            assert!(a.quaternion().is_finite());
+        }
+    }
+
+    #[test]
+    fn zero_gradient_does_not_produce_nan() {
+        // Perfectly aligned: f = 0, ∇f = 0. The C code computes 0 · (1/sqrt(0)) = NaN here.
+        for mode in [Mode::Paper, Mode::Xio] {
+            let mut f = Madgwick::<f32>::new(0.1, mode);
+            assert_eq!(f.update_imu([0.0; 3], [0.0, 0.0, 1.0], 0.01), UpdateKind::Imu);
+            assert_eq!(f.quaternion(), Quat::identity());
+        }
+        let mut f = Madgwick::<f32>::new(0.1, Mode::Paper);
+        assert_eq!(f.update_marg([0.0; 3], [0.0, 0.0, 9.8], [20.0, 0.0, -40.0], 0.01), UpdateKind::Marg);
+        assert_eq!(f.quaternion(), Quat::identity());
+    }
+
+    #[test]
+    fn absurd_values_never_give_nan_and_the_filter_recovers() {
+        for mode in [Mode::Paper, Mode::Xio] {
+            let mut f = Madgwick::<f32>::new(0.5, mode);
+            type Row = (Vec3<f32>, Vec3<f32>, Vec3<f32>, f32);
+            let garbage: [Row; 10] = [
+                ([1e30, -1e30, 1e30], [0.0, 0.0, 9.8], [20.0, 0.0, -40.0], 0.01),
+                ([f32::MAX, f32::MAX, f32::MAX], [f32::MAX, 0.0, 0.0], [f32::MIN, 0.0, 0.0], 0.01),
+                ([34.9, -34.9, 34.9], [156.9, 156.9, -156.9], [4912.0, 4912.0, -4912.0], 0.01), // saturated
+                ([0.0; 3], [1e-30, 1e-30, 1e-30], [1e-30, 0.0, 0.0], 0.01), // squared norms underflow
+                ([f32::NAN; 3], [f32::NAN; 3], [f32::NAN; 3], f32::NAN),
+                ([1.0; 3], [1.0; 3], [1.0; 3], f32::INFINITY),
+                ([1.0; 3], [f32::INFINITY; 3], [1.0; 3], 0.01),
+                ([f32::MIN_POSITIVE; 3], [f32::MIN_POSITIVE, 0.0, 0.0], [0.0, f32::MIN_POSITIVE, 0.0], 1e-30),
+                ([3.0e19, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], 1.0),
+                ([-1e38, 1e38, 0.0], [1e19, 1e19, 1e19], [1e19, -1e19, 1e19], 0.5),
+            ];
+            for _ in 0..50 {
+                for (g, a, m, dt) in garbage {
+                    f.update_marg(g, a, m, dt);
+                    assert!(f.quaternion().is_finite(), "{mode:?} {g:?} {a:?} {m:?} {dt}");
+                    let n = f.quaternion().norm();
+                    assert!((n - 1.0).abs() < 1e-3, "{mode:?} norm {n}");
+                    f.update_imu(g, a, dt);
+                    assert!(f.quaternion().is_finite());
+                }
+            }
+            // Recovery: a level sensor facing north converges back.
+            for _ in 0..3000 {
+                f.update_marg([0.0; 3], [0.0, 0.0, 9.8], [20.0, 0.0, -40.0], 0.01);
+            }
+            let err = f.quaternion().angle_to(Quat::identity()).to_degrees();
+            assert!(err < 0.5, "{mode:?}: {err}° after recovery");
+        }
+    }
+
+    #[test]
+    fn overflowing_integration_keeps_the_previous_state() {
+        for mode in [Mode::Paper, Mode::Xio] {
+            let mut f = Madgwick::<f32>::new(0.1, mode);
+            let q0 = f.quaternion();
+            assert_eq!(f.update_imu([3e38, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0), UpdateKind::Skipped(Skip::NonFinite));
+            assert_eq!(f.quaternion(), q0);
+            assert_eq!(
+                f.update_marg([0.0, -3e38, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, -1.0], 1.0),
+                UpdateKind::Skipped(Skip::NonFinite)
+            );
+            assert_eq!(f.quaternion(), q0);
+        }
+    }
+
+    #[test]
+    fn set_quaternion_rejects_garbage() {
+        let mut f = Madgwick::<f64>::new(0.1, Mode::Paper);
+        assert!(!f.set_quaternion(Quat::new(f64::NAN, 0.0, 0.0, 0.0)));
+        assert!(!f.set_quaternion(Quat::new(0.0, 0.0, 0.0, 0.0)));
+        assert_eq!(f.quaternion(), Quat::identity());
+        assert!(f.set_quaternion(Quat::new(0.0, 2.0, 0.0, 0.0)));
+        assert_eq!(f.quaternion(), Quat::new(0.0, 1.0, 0.0, 0.0));
+        f.set_quaternion_raw(Quat::new(f64::NAN, 0.0, 0.0, 0.0));
+        assert_eq!(f.quaternion(), Quat::new(0.0, 1.0, 0.0, 0.0));
+        f.set_beta(f64::NAN);
+        assert_eq!(f.beta(), 0.1);
+        f.set_max_dt(-1.0);
+        assert_eq!(f.max_dt(), DEFAULT_MAX_DT);
+    }
+}

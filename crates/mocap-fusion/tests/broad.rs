@@ -9,11 +9,11 @@
 //! comma-separated list of trial-name prefixes (e.g. `01,27`) runs a subset. The test prints a
 //! Markdown table (run with `-- --nocapture`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use mocap_fusion::metrics::{rmse_deg, OrientationRmse};
-use mocap_fusion::{fuse, read_columns, FuseOptions, InitOrientation, Mode, Quat};
+use mocap_fusion::{fuse, fuse_file, read_columns, FuseOptions, InitOrientation, Mode, Quat};
 
 const RATE_HZ: f64 = 2000.0 / 7.0;
 const BETA: f64 = 0.12;
@@ -34,7 +34,7 @@ struct Reference {
     paper: [f64; 3],
 }
 
-fn read_reference(dir: &PathBuf) -> Vec<Reference> {
+fn read_reference(dir: &Path) -> Vec<Reference> {
     let text = std::fs::read_to_string(dir.join("madgwick_reference.csv")).unwrap();
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
@@ -108,6 +108,13 @@ fn broad_xio_and_paper() {
         let opt: Vec<[f64; 4]> = (0..n).map(|i| [c[9][i], c[10][i], c[11][i], c[12][i]]).collect();
         let movement: Vec<bool> = c[13].iter().map(|m| *m == 1.0).collect();
 
+        if rows.is_empty() {
+            // The file API (what `mocap-process fuse` wraps) gives the same quaternions.
+            let o = FuseOptions::new(RATE_HZ, BETA).xio().init(InitOrientation::BroadAccMag);
+            let from_file = fuse_file(&path, &o).unwrap();
+            assert_eq!(from_file, fuse(&gyr, &acc, Some(&mag), &o).unwrap());
+            assert_eq!(from_file.len(), n);
+        }
         let xio = run(&gyr, &acc, &mag, &opt, &movement, Mode::Xio, InitOrientation::BroadAccMag);
         let paper = run(&gyr, &acc, &mag, &opt, &movement, Mode::Paper, InitOrientation::BroadAccMag);
         let paper_ok_init = run(&gyr, &acc, &mag, &opt, &movement, Mode::Paper, InitOrientation::AccMag);
@@ -144,12 +151,15 @@ fn broad_xio_and_paper() {
     if k > 0.0 {
         let mean = |f: fn(&(f64, f64, f64, f64)) -> f64| rows.iter().map(f).sum::<f64>() / k;
         println!(
-            "| mean over {} trials | {:.4} | {:.4} | | {:.4} | {:.4} | | | | | | | |\n({:.1} s)",
+            "| mean over {} trials | {:.4} | {:.4} | | {:.4} | {:.4} | | | | | | | |\n\
+             max |Δ| total: x-io {:.5}°, paper {:.5}° ({:.1} s)",
             rows.len(),
             mean(|r| r.0),
             mean(|r| r.1),
             mean(|r| r.2),
             mean(|r| r.3),
+            rows.iter().map(|r| (r.0 - r.1).abs()).fold(0.0, f64::max),
+            rows.iter().map(|r| (r.2 - r.3).abs()).fold(0.0, f64::max),
             start.elapsed().as_secs_f64()
         );
     }

@@ -106,6 +106,17 @@ pub fn shutdown_token() -> anyhow::Result<CancellationToken> {
     Ok(token)
 }
 
+/// Ends a binary: prints the error chain (`error: …: …`) without a backtrace and exits 1.
+pub fn exit_code(result: anyhow::Result<()>) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
 /// The machine's host name, for default rig and recorder names.
 pub fn host_name() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")

@@ -60,7 +60,8 @@ pub fn bridge_control(rig: &str) -> String {
 }
 
 /// `mocap/<rig>/bridge/history/<SOU>` — queryable with parameters [`crate::SeqRange`]; one reply per
-/// sample still held, each a postcard [`crate::SouSample`].
+/// sample still held, each a postcard [`crate::SouSample`], all on this same key: query it with
+/// `ConsolidationMode::None`, or Zenoh keeps only the last reply.
 pub fn bridge_history(rig: &str, sou: &str) -> String {
     format!("{ROOT}/{rig}/bridge/history/{sou}")
 }

@@ -60,7 +60,11 @@ fn secs(name: &str, v: f64) -> anyhow::Result<Duration> {
     Duration::try_from_secs_f64(v).map_err(|_| anyhow::anyhow!("--{name} {v}: must be a non-negative number of seconds"))
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    mocap_node::exit_code(real_main())
+}
+
+fn real_main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     mocap_node::init_tracing();
     let mut c = SimConfig::new(cli.count, cli.dir.clone());
