@@ -80,8 +80,8 @@ pub use real::Real;
 pub use batch::{fuse, fuse_with_stats, FuseError, FuseOptions, FuseStats, InitOrientation};
 #[cfg(feature = "std")]
 pub use csv::{
-    fuse_file, fuse_file_with_stats, read_columns, read_imu_csv, read_quaternions, write_quaternions,
-    write_quaternions_file, ImuLog,
+    fuse_file, fuse_file_with_stats, read_columns, read_imu_csv, read_quaternions,
+    write_quaternions, write_quaternions_file, ImuLog,
 };
 #[cfg(feature = "std")]
 pub use synth::{ImuSynth, RawImu, SynthConfig};

@@ -221,9 +221,21 @@ impl<T: Real> Quat<T> {
         let Quat { w, x, y, z } = self;
         let (one, two) = (T::ONE, T::TWO);
         [
-            [one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y)],
-            [two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x)],
-            [two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y)],
+            [
+                one - two * (y * y + z * z),
+                two * (x * y - w * z),
+                two * (x * z + w * y),
+            ],
+            [
+                two * (x * y + w * z),
+                one - two * (x * x + z * z),
+                two * (y * z - w * x),
+            ],
+            [
+                two * (x * z - w * y),
+                two * (y * z + w * x),
+                one - two * (x * x + y * y),
+            ],
         ]
     }
 }
@@ -327,7 +339,9 @@ mod tests {
     fn normalized_rejects_bad() {
         assert!(Quat::new(0.0f32, 0.0, 0.0, 0.0).normalized().is_none());
         assert!(Quat::new(f32::NAN, 0.0, 0.0, 1.0).normalized().is_none());
-        assert!(Quat::new(f32::MAX, f32::MAX, 0.0, 0.0).normalized().is_none());
+        assert!(Quat::new(f32::MAX, f32::MAX, 0.0, 0.0)
+            .normalized()
+            .is_none());
         assert!(!usable3([0.0f32, 0.0, 0.0]));
         assert!(!usable3([1e30f32, 0.0, 0.0]));
         assert!(usable3([1e-3f32, 0.0, 0.0]));

@@ -77,7 +77,11 @@ impl SynthConfig {
             gyr_noise: 0.1_f64.to_radians(),
             acc_noise: 0.02,
             mag_noise: 0.3,
-            gyr_bias: [0.3_f64.to_radians(), -0.2_f64.to_radians(), 0.1_f64.to_radians()],
+            gyr_bias: [
+                0.3_f64.to_radians(),
+                -0.2_f64.to_radians(),
+                0.1_f64.to_radians(),
+            ],
             acc_bias: [0.05, -0.03, 0.04],
             mag_bias: [1.0, -0.5, 0.7],
             gyr_bias_drift: 0.005_f64.to_radians(),
@@ -115,7 +119,10 @@ pub struct SplitMix64 {
 
 impl SplitMix64 {
     pub fn new(seed: u64) -> Self {
-        SplitMix64 { state: seed, spare: None }
+        SplitMix64 {
+            state: seed,
+            spare: None,
+        }
     }
 
     pub fn next_u64(&mut self) -> u64 {
@@ -184,14 +191,22 @@ impl ImuSynth {
         let ok_dt = dt > 0.0 && dt.is_finite();
         if ok_dt {
             let s = dt.sqrt();
-            let (gd, ad, md) = (c.gyr_bias_drift * s, c.acc_bias_drift * s, c.mag_bias_drift * s);
+            let (gd, ad, md) = (
+                c.gyr_bias_drift * s,
+                c.acc_bias_drift * s,
+                c.mag_bias_drift * s,
+            );
             for i in 0..3 {
                 self.gyr_bias[i] += gd * self.rng.normal();
                 self.acc_bias[i] += ad * self.rng.normal();
                 self.mag_bias[i] += md * self.rng.normal();
             }
         }
-        let rate = if ok_dt { body_rate(q_prev, q_now, dt) } else { [0.0; 3] };
+        let rate = if ok_dt {
+            body_rate(q_prev, q_now, dt)
+        } else {
+            [0.0; 3]
+        };
         let acc_true = q_now.rotate_inverse([0.0, 0.0, c.gravity]);
         let mag_true = q_now.rotate_inverse(c.field_nwu);
         let mut out = RawImu::default();
@@ -289,7 +304,10 @@ mod tests {
         assert!((sd - 0.01).abs() < 5e-4, "{sd}");
 
         // random walk: after T seconds the bias spread is drift·√T
-        let cfg = SynthConfig { gyr_bias_drift: 0.02, ..SynthConfig::ideal() };
+        let cfg = SynthConfig {
+            gyr_bias_drift: 0.02,
+            ..SynthConfig::ideal()
+        };
         let mut finals = Vec::new();
         for seed in 0..300 {
             let mut syn = ImuSynth::new(cfg.clone(), seed);
@@ -299,7 +317,8 @@ mod tests {
             finals.push(syn.biases().0[2]);
         }
         let m = finals.iter().sum::<f64>() / finals.len() as f64;
-        let sd = (finals.iter().map(|b| (b - m) * (b - m)).sum::<f64>() / finals.len() as f64).sqrt();
+        let sd =
+            (finals.iter().map(|b| (b - m) * (b - m)).sum::<f64>() / finals.len() as f64).sqrt();
         assert!((sd - 0.04).abs() < 0.006, "drift sd {sd}");
 
         // deterministic from the seed, different across seeds

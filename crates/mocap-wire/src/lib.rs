@@ -19,4 +19,4 @@ pub mod sample;
 pub use codec::{SouLine, SouLineCodec};
 pub use line::{LineFormat, ParsedLine, RejectReason};
 pub use payload::{decode, encode, DecodeError, Payload};
-pub use sample::{DeviceStamp, Orientation, SeqRange, SouSample, WIRE_VERSION};
+pub use sample::{DeviceStamp, JointSample, Orientation, PoseFrame, PoseJoint, SeqRange, SouSample, WIRE_VERSION};

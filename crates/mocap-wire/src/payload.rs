@@ -6,7 +6,7 @@
 
 use serde::{de::DeserializeOwned, Serialize};
 
-use crate::sample::{Orientation, SouSample, MAX_SOU_ID, WIRE_VERSION};
+use crate::sample::{JointSample, Orientation, PoseFrame, SouSample, MAX_SOU_ID, WIRE_VERSION};
 
 /// A type that travels as a postcard payload.
 pub trait Payload: Serialize + DeserializeOwned {
@@ -84,6 +84,53 @@ impl Payload for SouSample {
     }
 }
 
+fn check_unit(what: &str, q: &[f64; 4]) -> Result<(), String> {
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !n.is_finite() || (n - 1.0).abs() > 1e-3 {
+        return Err(format!("{what}: quaternion norm {n} is not 1"));
+    }
+    Ok(())
+}
+
+fn check_node(what: &str, id: &str) -> Result<(), String> {
+    if id.is_empty() || id.len() > 32 || !id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_') {
+        return Err(format!("{what}: node id {id:?} is not 1–32 of [A-Za-z0-9_]"));
+    }
+    Ok(())
+}
+
+/// Most joints a frame may carry (a bound for hostile input; bodies are far smaller).
+pub const MAX_JOINTS: usize = 256;
+
+impl Payload for PoseFrame {
+    fn format(&self) -> u8 {
+        self.format
+    }
+    fn validate(&self) -> Result<(), String> {
+        if self.joints.len() > MAX_JOINTS {
+            return Err(format!("{} joints > {MAX_JOINTS}", self.joints.len()));
+        }
+        for (i, j) in self.joints.iter().enumerate() {
+            check_node(&format!("joints[{i}]"), &j.node)?;
+            check_unit(&format!("joints[{i}] ({})", j.node), &j.q)?;
+        }
+        Ok(())
+    }
+}
+
+impl Payload for JointSample {
+    fn format(&self) -> u8 {
+        self.format
+    }
+    fn validate(&self) -> Result<(), String> {
+        check_node("node", &self.node)?;
+        if let Some(p) = &self.parent {
+            check_node("parent", p)?;
+        }
+        check_unit("q", &self.q)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -117,6 +164,31 @@ mod tests {
         }
     }
 
+    pub(crate) fn example_pose() -> PoseFrame {
+        PoseFrame {
+            format: WIRE_VERSION,
+            epoch: 7,
+            seq: 129,
+            t_us: 1_765_000_000_000_001,
+            joints: vec![
+                crate::sample::PoseJoint { node: "N0_0".into(), q: [1.0, 0.0, 0.0, 0.0] },
+                crate::sample::PoseJoint { node: "N0_1".into(), q: [0.5, 0.5, -0.5, 0.5] },
+            ],
+        }
+    }
+
+    pub(crate) fn example_joint() -> JointSample {
+        JointSample {
+            format: WIRE_VERSION,
+            epoch: 7,
+            seq: 3,
+            t_us: 1000,
+            node: "N1_1".into(),
+            parent: Some("N1_0".into()),
+            q: [0.0, 1.0, 0.0, 0.0],
+        }
+    }
+
     fn hex(b: &[u8]) -> String {
         b.iter().map(|x| format!("{x:02x}")).collect()
     }
@@ -128,7 +200,7 @@ mod tests {
 
     /// The golden vectors of docs/wire.md, which the Python decoder and the firmware tests share.
     fn golden() -> Vec<(String, String)> {
-        let text = include_str!("../../../docs/golden/sou_sample.txt");
+        let text = include_str!("../../../docs/golden/payloads.txt");
         text.lines()
             .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
             .map(|l| {
@@ -146,6 +218,20 @@ mod tests {
         assert_eq!(hex(&encode(&example_v2())), find("v2_quat_missing_node0"));
         assert_eq!(decode::<SouSample>(&unhex(&find("v1_euler"))).unwrap(), example_v1());
         assert_eq!(decode::<SouSample>(&unhex(&find("v2_quat_missing_node0"))).unwrap(), example_v2());
+        assert_eq!(hex(&encode(&example_pose())), find("pose_frame"));
+        assert_eq!(decode::<PoseFrame>(&unhex(&find("pose_frame"))).unwrap(), example_pose());
+        assert_eq!(hex(&encode(&example_joint())), find("joint_sample"));
+        assert_eq!(decode::<JointSample>(&unhex(&find("joint_sample"))).unwrap(), example_joint());
+    }
+
+    #[test]
+    fn pose_frames_are_checked() {
+        let mut p = example_pose();
+        p.joints[1].q = [2.0, 0.0, 0.0, 0.0];
+        assert!(matches!(decode::<PoseFrame>(&encode(&p)), Err(DecodeError::Invalid(_))));
+        let mut p = example_pose();
+        p.joints[0].node = "N0/0".into();
+        assert!(matches!(decode::<PoseFrame>(&encode(&p)), Err(DecodeError::Invalid(_))));
     }
 
     #[test]
@@ -190,5 +276,7 @@ mod tests {
     fn print_golden() {
         println!("v1_euler {}", hex(&encode(&example_v1())));
         println!("v2_quat_missing_node0 {}", hex(&encode(&example_v2())));
+        println!("pose_frame {}", hex(&encode(&example_pose())));
+        println!("joint_sample {}", hex(&encode(&example_joint())));
     }
 }

@@ -68,6 +68,46 @@ impl SouSample {
     }
 }
 
+/// One node's rotation relative to its parent (the anchor: its world rotation), from the processor.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseJoint {
+    /// Node id, e.g. `N1_0`.
+    pub node: String,
+    /// w-first unit quaternion `q_parent⁻¹ ⊗ q_node` (sensor→earth conventions, NWU).
+    pub q: [f64; 4],
+}
+
+/// A whole-body frame, published by `mocap-process stream` on [`crate::keys::pose`]; the live
+/// Blender add-on decodes it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseFrame {
+    /// [`WIRE_VERSION`].
+    pub format: u8,
+    /// The processor run this frame belongs to (Unix µs at its start).
+    pub epoch: u64,
+    /// Frame counter, contiguous within an epoch.
+    pub seq: u64,
+    /// Time of validity on the bridge's clock (Unix µs).
+    pub t_us: u64,
+    /// Every node of the body, parents before children.
+    pub joints: Vec<PoseJoint>,
+}
+
+/// One node's relative rotation as a stream of its own, on [`crate::keys::joint`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JointSample {
+    /// [`WIRE_VERSION`].
+    pub format: u8,
+    pub epoch: u64,
+    pub seq: u64,
+    pub t_us: u64,
+    pub node: String,
+    /// The parent node id (`None` for the anchor).
+    pub parent: Option<String>,
+    /// w-first unit quaternion, relative to the parent.
+    pub q: [f64; 4],
+}
+
 /// A request to the bridge's history queryable: the samples of one SOU with `from ≤ seq ≤ to`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SeqRange {

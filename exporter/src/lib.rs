@@ -1,0 +1,1 @@
+//! mocap-export library (stub).
