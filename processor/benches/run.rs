@@ -17,6 +17,18 @@ use mocap_process::clean::{clean_bytes, CleanOptions};
 use mocap_process::pipeline::{process, PipelineConfig, Processed, Quiet, RelativeMode};
 use mocap_process::synth::{Synth, SynthConfig};
 
+/// CPU seconds (user + system) used so far by this process's waited-for children (Linux /proc, in
+/// USER_HZ = 100 ticks per second); `None` elsewhere.
+fn children_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    // After "pid (comm) ", field 3 is f[0]; cutime and cstime are fields 16 and 17.
+    let cu: f64 = f.get(13)?.parse().ok()?;
+    let cs: f64 = f.get(14)?.parse().ok()?;
+    Some((cu + cs) / 100.0)
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -41,44 +53,64 @@ fn bench_run(runs: usize) {
     let out = dir.join("out.csv");
     let bin = env!("CARGO_BIN_EXE_mocap-process");
     let mut times = Vec::new();
+    let mut cpu = Vec::new();
     for _ in 0..runs {
+        let c0 = children_cpu_s();
         let t = Instant::now();
         let st = Command::new(bin).arg("run").arg(&input).arg("-o").arg(&out).status().expect("run the binary");
         assert!(st.success(), "mocap-process run failed");
         times.push(t.elapsed().as_secs_f64());
+        if let (Some(a), Some(b)) = (c0, children_cpu_s()) {
+            cpu.push(b - a);
+        }
     }
     let rust = median(times.clone());
     let rows = std::fs::read(&out).map(|d| d.iter().filter(|&&b| b == b'\n').count()).unwrap_or(0);
-    println!("mocap-process run (default stages, {runs} runs): median {rust:.3} s, min {:.3} s, max {:.3} s; {} output rows",
-        times.iter().cloned().fold(f64::INFINITY, f64::min), times.iter().cloned().fold(0.0, f64::max), rows.saturating_sub(1));
+    println!(
+        "mocap-process run (default stages, {runs} runs): wall median {rust:.3} s, min {:.3} s, max {:.3} s; CPU (user+sys) median {}; {} output rows",
+        times.iter().cloned().fold(f64::INFINITY, f64::min),
+        times.iter().cloned().fold(0.0, f64::max),
+        if cpu.is_empty() { "n/a".to_string() } else { format!("{:.2} s", median(cpu.clone())) },
+        rows.saturating_sub(1)
+    );
 
-    // Where the time goes, in process.
-    let t = Instant::now();
-    let data = std::fs::read(&input).unwrap();
-    let t_read = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let c = clean_bytes(&data, "hour.csv", &CleanOptions::default()).unwrap();
-    let t_clean = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let p = process(&c, &Body::table1(), &PipelineConfig::default(), &mut Quiet).unwrap();
-    let t_proc = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let mut sink = Vec::with_capacity(128 << 20);
-    mocap_process::output::write_csv(&p, &mut sink, &mut |_| {}).unwrap();
-    let t_fmt = t.elapsed().as_secs_f64();
-    println!("in process: read {t_read:.3} s, clean {t_clean:.3} s, relative+smooth+unwrap {t_proc:.3} s, format CSV {t_fmt:.3} s ({:.0} MB)", sink.len() as f64 / 1e6);
-    drop((c, p, sink, data));
+    // Where the time goes, in process (best of 3, to see through a busy machine).
+    let (mut t_read, mut t_clean, mut t_proc, mut t_fmt, mut mb) = (f64::MAX, f64::MAX, f64::MAX, f64::MAX, 0.0);
+    for _ in 0..3 {
+        let t = Instant::now();
+        let data = std::fs::read(&input).unwrap();
+        t_read = t_read.min(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let c = clean_bytes(&data, "hour.csv", &CleanOptions::default()).unwrap();
+        t_clean = t_clean.min(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let p = process(&c, &Body::table1(), &PipelineConfig::default(), &mut Quiet).unwrap();
+        t_proc = t_proc.min(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let mut sink = Vec::with_capacity(128 << 20);
+        mocap_process::output::write_csv(&p, &mut sink, &mut |_| {}).unwrap();
+        t_fmt = t_fmt.min(t.elapsed().as_secs_f64());
+        mb = sink.len() as f64 / 1e6;
+    }
+    println!("in process (best of 3): read {t_read:.3} s, clean {t_clean:.3} s, relative+smooth+unwrap {t_proc:.3} s, format CSV {t_fmt:.3} s ({mb:.0} MB)");
 
     // The thesis-style Python baseline on the same file, now.
     let py = std::env::var("MOCAP_PYTHON").unwrap_or_else(|_| "python3".into());
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/baseline.py");
     let py_out = dir.join("out-python.csv");
     let mut ptimes = Vec::new();
+    let mut pcpu = Vec::new();
     let pruns = std::env::var("MOCAP_PY_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(3usize);
     for _ in 0..pruns {
+        let c0 = children_cpu_s();
         let t = Instant::now();
         match Command::new(&py).arg(&script).arg(&input).arg(&py_out).status() {
-            Ok(st) if st.success() => ptimes.push(t.elapsed().as_secs_f64()),
+            Ok(st) if st.success() => {
+                ptimes.push(t.elapsed().as_secs_f64());
+                if let (Some(a), Some(b)) = (c0, children_cpu_s()) {
+                    pcpu.push(b - a);
+                }
+            }
             Ok(st) => {
                 println!("python baseline failed ({st}); set MOCAP_PYTHON to a python with pandas and scipy");
                 break;
@@ -91,7 +123,12 @@ fn bench_run(runs: usize) {
     }
     if !ptimes.is_empty() {
         let p = median(ptimes.clone());
-        println!("python baseline (pandas+scipy: clean + relative + gaussian, {} runs): median {p:.3} s; ratio python/rust = {:.1}×", ptimes.len(), p / rust);
+        println!(
+            "python baseline (pandas+scipy: clean + relative + gaussian, {} runs): wall median {p:.3} s, CPU median {}; ratio python/rust (wall medians) = {:.1}×",
+            ptimes.len(),
+            if pcpu.is_empty() { "n/a".to_string() } else { format!("{:.2} s", median(pcpu.clone())) },
+            p / rust
+        );
     }
 }
 

@@ -182,9 +182,7 @@ fn sou_index(sous: &mut Vec<SouSeries>, id: &str) -> usize {
 /// [`mocap_wire::line::parse_line`] (numbers through its [`parse_decimal`]), without allocating.
 /// `None` for anything else; the caller then asks `parse_line` for the reason.
 pub fn fast_v1(rest: &[u8]) -> Option<(&str, [f64; 6])> {
-    if !rest.iter().all(|&b| (0x20..=0x7e).contains(&b)) {
-        return None;
-    }
+    // Non-printable bytes need no check of their own: they fail the SOU id or number rules.
     let text = std::str::from_utf8(rest).ok()?;
     let mut f = text.split(',');
     let sou = f.next()?;
@@ -243,7 +241,7 @@ pub fn clean_bytes_with_progress(
     // The SOU most recently seen: lines of one unit often come in runs, and there are few units.
     let mut last_sou = usize::MAX;
     while pos < data.len() {
-        let (raw, complete) = match data[pos..].iter().position(|&b| b == b'\n') {
+        let (raw, complete) = match memchr::memchr(b'\n', &data[pos..]) {
             Some(i) => {
                 let l = &data[pos..pos + i];
                 pos += i + 1;

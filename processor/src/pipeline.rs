@@ -47,7 +47,8 @@ pub struct NodeTrack {
     pub parent: Option<String>,
     /// Re-based time stamps (ms), increasing.
     pub t_ms: Vec<f64>,
-    /// Rotation relative to the parent (the anchor: its own world rotation).
+    /// Rotation relative to the parent (the anchor: its own world rotation); the first has w ≥ 0 and
+    /// consecutive ones never flip sign.
     pub q: Vec<Rot>,
     /// ZYX Euler angles (degrees) `[yaw, pitch, roll]` of the same rotation, unwrapped; in euler mode
     /// the thesis's subtracted angles.
@@ -78,6 +79,8 @@ pub enum ProcessError {
     BadRate(f64),
     #[error("{origin}: --rate {rate}: the nodes share no time span to resample (latest first sample {start} ms, earliest last {end} ms)")]
     NoCommonSpan { origin: String, rate: f64, start: f64, end: f64 },
+    #[error("--rate {rate}: {samples} samples per node is too many (at most 100 million)")]
+    RateTooHigh { rate: f64, samples: f64 },
     #[error("--relative euler works with --smooth gaussian, fft or none (it smooths the subtracted angles), not {0}")]
     EulerSmooth(String),
 }
@@ -198,6 +201,23 @@ fn smooth_euler(e: &[[f64; 3]], spec: &SmoothSpec, planner: &mut RealFftPlanner<
     (0..e.len()).map(|i| [axes[0][i], axes[1][i], axes[2][i]]).collect()
 }
 
+/// Gives a quaternion series one sign convention: the first has w ≥ 0, each next one is on the side
+/// of its predecessor (no sign flips between neighbours, so downstream interpolation stays short).
+pub fn hemisphere_continuous(q: &mut [Rot]) {
+    let mut prev: Option<nalgebra::Vector4<f64>> = None;
+    for r in q.iter_mut() {
+        let c = r.quaternion().coords;
+        let flip = match prev {
+            None => c[3] < 0.0,
+            Some(p) => p.dot(&c) < 0.0,
+        };
+        if flip {
+            *r = Rot::new_unchecked(-*r.quaternion());
+        }
+        prev = Some(r.quaternion().coords);
+    }
+}
+
 /// Runs the whole pipeline on cleaned data.
 pub fn process(c: &Cleaned, body: &Body, cfg: &PipelineConfig, progress: &mut dyn Progress) -> Result<Processed, ProcessError> {
     if let Some((s, e)) = cfg.tpose {
@@ -309,6 +329,10 @@ pub fn process(c: &Cleaned, body: &Body, cfg: &PipelineConfig, progress: &mut dy
         Some(rate) => {
             let start = times.iter().map(|t| t[0]).fold(f64::NEG_INFINITY, f64::max);
             let end = times.iter().map(|t| t[t.len() - 1]).fold(f64::INFINITY, f64::min);
+            let samples = (end - start) / 1000.0 * rate;
+            if samples > 1e8 {
+                return Err(ProcessError::RateTooHigh { rate, samples: samples.round() });
+            }
             let clock = uniform_clock(start, end, rate);
             if clock.is_empty() {
                 return Err(ProcessError::NoCommonSpan { origin: c.origin.clone(), rate, start, end });
@@ -340,6 +364,8 @@ pub fn process(c: &Cleaned, body: &Body, cfg: &PipelineConfig, progress: &mut dy
                 (t, q, e)
             }
         };
+        let mut q = q;
+        hemisphere_continuous(&mut q);
         let node = &body.nodes()[i];
         nodes.push(NodeTrack { id: node.id.clone(), parent: node.parent.clone(), t_ms: t, q, euler: e, raw });
         progress.advance(1);

@@ -79,6 +79,9 @@ impl FromStr for SmoothSpec {
             if !v.is_finite() || v < 0.0 {
                 return Err(err(format!("{val} must be a finite number ≥ 0")));
             }
+            if v > 10_000.0 {
+                return Err(err(format!("{val} is too large (at most 10000)")));
+            }
             match name {
                 Some(n) => {
                     if kv.iter().any(|(k, _)| k == n) {
@@ -262,6 +265,18 @@ pub fn fft_filter(x: &[f64], threshold: f64, keep: f64, planner: &mut RealFftPla
 /// The thesis's frequency-domain smoothing of one angle series (degrees), on cos and sin.
 pub fn fft_angles(deg: &[f64], threshold: f64, keep: f64, planner: &mut RealFftPlanner<f64>) -> Vec<f64> {
     cartesian(deg, |v| fft_filter(v, threshold, keep, planner))
+}
+
+/// numpy's `rfft(x)`: the n/2 + 1 non-negative-frequency bins, unnormalised.
+pub fn rfft(x: &[f64], planner: &mut RealFftPlanner<f64>) -> Vec<Complex<f64>> {
+    if x.is_empty() {
+        return Vec::new();
+    }
+    let fwd = planner.plan_fft_forward(x.len());
+    let mut buf = x.to_vec();
+    let mut spec = fwd.make_output_vec();
+    fwd.process(&mut buf, &mut spec).expect("buffer sizes come from the plan");
+    spec
 }
 
 /// The amplitude spectrum |rfft(x)| / n (for plots).

@@ -289,7 +289,6 @@ pub fn read_quaternions(path: impl AsRef<Path>) -> Result<Vec<[f64; 4]>, FuseErr
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::filter::Mode;
 
     fn tmpdir() -> PathBuf {
         let d = std::env::temp_dir().join(format!("mocap-fusion-csv-{}", std::process::id()));
@@ -416,9 +415,21 @@ mod tests {
         assert_eq!(st.marg, 1);
     }
 
+    #[cfg(not(feature = "csv"))]
+    #[test]
+    fn gzip_without_the_csv_feature_is_a_clear_error() {
+        let d = tmpdir();
+        let p = d.join("x.csv.gz");
+        std::fs::write(&p, [0x1f, 0x8b, 8, 0, 0, 0]).unwrap();
+        let e = fuse_file(&p, &FuseOptions::new(100.0, 0.1)).unwrap_err();
+        assert!(matches!(e, FuseError::GzipUnsupported { .. }), "{e}");
+        std::fs::remove_dir_all(&d).ok();
+    }
+
     #[cfg(feature = "csv")]
     #[test]
     fn gzip_and_plain_files_and_writer_roundtrip() {
+        use crate::filter::Mode;
         use std::io::Write as _;
         let d = tmpdir();
         let plain = d.join("a.csv");

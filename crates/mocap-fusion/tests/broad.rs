@@ -9,6 +9,9 @@
 //! comma-separated list of trial-name prefixes (e.g. `01,27`) runs a subset. The test prints a
 //! Markdown table (run with `-- --nocapture`).
 
+// The BROAD files are gzip'd: needs the `csv` feature (on by default).
+#![cfg(feature = "csv")]
+
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 

@@ -1,0 +1,12 @@
+//! The integration tests of mocap-process: one binary, a module per area.
+
+#[path = "suite/cleaning.rs"]
+mod cleaning;
+#[path = "suite/cli.rs"]
+mod cli;
+#[path = "suite/reference.rs"]
+mod reference;
+#[path = "suite/summary.rs"]
+mod summary;
+#[path = "suite/truth.rs"]
+mod truth;
