@@ -12,7 +12,9 @@ use std::io::{self, Write};
 use serde_json::json;
 
 use crate::mapping::{Angle, Axes, Drive, Mapping};
-use crate::motion::{frame_number, Motion, Track};
+use mocap_body::rotation::EulerZyx;
+
+use crate::motion::{frame_number, Motion};
 
 /// The keyframing code appended after the data.
 pub const SCRIPT_BODY: &str = include_str!("py/anim_body.py");
@@ -74,8 +76,35 @@ pub fn base64(data: &[u8]) -> String {
     String::from_utf8(out).expect("ascii")
 }
 
-fn angle_of(tr: &Track, k: usize, a: Angle) -> f64 {
-    let e = tr.euler[k];
+/// The CSV's ZYX triples made continuous *as triples*: each sample takes, of `(y, p, r)` and its twin
+/// `(y+180, 180−p, r+180)` with every angle shifted by multiples of 360°, the one nearest the previous
+/// sample. Per-channel unwrapping alone leaves gimbal flips in, and once the thesis mapping assigns the
+/// angles to other Euler channels a flip is a real jump the Blender-side filter cannot undo.
+pub fn continuous_zyx(e: &[EulerZyx]) -> Vec<EulerZyx> {
+    let near = |a: f64, p: f64| a + ((p - a) / 360.0).round() * 360.0;
+    let mut out: Vec<EulerZyx> = Vec::with_capacity(e.len());
+    for &c in e {
+        let Some(p) = out.last().copied() else {
+            out.push(c);
+            continue;
+        };
+        let mut best = c;
+        let mut cost = f64::INFINITY;
+        for t in [c, EulerZyx { yaw: c.yaw + 180.0, pitch: 180.0 - c.pitch, roll: c.roll + 180.0 }] {
+            let t = EulerZyx { yaw: near(t.yaw, p.yaw), pitch: near(t.pitch, p.pitch), roll: near(t.roll, p.roll) };
+            let d = (t.yaw - p.yaw).abs() + (t.pitch - p.pitch).abs() + (t.roll - p.roll).abs();
+            if d < cost {
+                cost = d;
+                best = t;
+            }
+        }
+        out.push(best);
+    }
+    out
+}
+
+fn angle_of(e: &[EulerZyx], k: usize, a: Angle) -> f64 {
+    let e = e[k];
     match a {
         Angle::Yaw => e.yaw,
         Angle::Pitch => e.pitch,
@@ -141,7 +170,7 @@ pub fn write_script<W: Write>(motion: &Motion, mapping: &Mapping, opts: &Blender
                             what: format!("reads node {} whose sample times differ from {}'s", c.node, e.node),
                         });
                     }
-                    src.push(s);
+                    src.push(continuous_zyx(&s.euler));
                 }
                 for k in 0..tr.t_ms.len() {
                     for (c, s) in ch.iter().zip(&src) {
@@ -201,6 +230,17 @@ pub fn write_script<W: Write>(motion: &Motion, mapping: &Mapping, opts: &Blender
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn zyx_triples_are_made_continuous() {
+        let e = |yaw, pitch, roll| EulerZyx { yaw, pitch, roll };
+        // A yaw wrap and a gimbal flip (pitch through 90°: the principal triple jumps to yaw+180, roll+180).
+        let out = continuous_zyx(&[e(179.0, 88.0, 0.0), e(-179.0, 89.0, 0.0), e(1.0, 89.0, 180.0), e(1.0, 87.0, -180.0)]);
+        let want = [e(179.0, 88.0, 0.0), e(181.0, 89.0, 0.0), e(181.0, 91.0, 0.0), e(181.0, 93.0, 0.0)];
+        for (o, w) in out.iter().zip(want) {
+            assert!((o.yaw - w.yaw).abs() < 1e-9 && (o.pitch - w.pitch).abs() < 1e-9 && (o.roll - w.roll).abs() < 1e-9, "{o:?} {w:?}");
+        }
+    }
 
     #[test]
     fn base64_matches_rfc4648() {

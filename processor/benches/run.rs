@@ -44,7 +44,9 @@ fn hour_file(dir: &Path) -> PathBuf {
 }
 
 fn bench_run(runs: usize) {
-    let dir = std::env::var_os("MOCAP_BENCH_DIR").map(PathBuf::from).unwrap_or_else(|| std::env::temp_dir().join("mocap-process-bench"));
+    let dir = std::env::var_os("MOCAP_BENCH_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| std::env::temp_dir().join("mocap-process-bench"));
     std::fs::create_dir_all(&dir).expect("bench dir");
     let input = hour_file(&dir);
     let bytes = std::fs::metadata(&input).map(|m| m.len()).unwrap_or(0);
@@ -190,8 +192,12 @@ fn smoothing() {
         for (_, noise, speed) in &scenarios {
             let mut e = 0.0;
             for seed in 1..=3 {
-                let s = Synth::new(Body::table1(), SynthConfig { noise_deg: *noise, speed: *speed, seed, seconds: 60.0, ..Default::default() });
-                let cfg = PipelineConfig { tpose: Some((0.5, 2.5)), smooth: spec.parse().unwrap(), ..Default::default() };
+                let s = Synth::new(
+                    Body::table1(),
+                    SynthConfig { noise_deg: *noise, speed: *speed, seed, seconds: 60.0, ..Default::default() },
+                );
+                let cfg =
+                    PipelineConfig { tpose: Some((0.5, 2.5)), smooth: spec.parse().unwrap(), ..Default::default() };
                 let (p, t0) = run_synth(&s, &cfg);
                 e += mean_error(&s, &p, t0, None) / 3.0;
             }
@@ -205,9 +211,15 @@ fn smoothing() {
 fn contrast() {
     let arms = ["N1_0", "N1_1", "N2_0", "N2_1"];
     for amp in [1.0, 1.4, 1.5, 2.0] {
-        let s = Synth::new(Body::table1(), SynthConfig { mounting_deg: 0.0, heading_deg: 0.0, amplitude: amp, seed: 7, ..Default::default() });
+        let s = Synth::new(
+            Body::table1(),
+            SynthConfig { mounting_deg: 0.0, heading_deg: 0.0, amplitude: amp, seed: 7, ..Default::default() },
+        );
         let q = run_synth(&s, &PipelineConfig { smooth: "none".parse().unwrap(), ..Default::default() });
-        let e = run_synth(&s, &PipelineConfig { relative: RelativeMode::Euler, smooth: "none".parse().unwrap(), ..Default::default() });
+        let e = run_synth(
+            &s,
+            &PipelineConfig { relative: RelativeMode::Euler, smooth: "none".parse().unwrap(), ..Default::default() },
+        );
         println!(
             "amplitude ×{amp}: arm nodes mean error: euler {:.2}°, quat {:.2}°; all nodes: euler {:.2}°, quat {:.2}°",
             mean_error(&s, &e.0, e.1, Some(&arms)),
@@ -225,6 +237,18 @@ fn main() {
         None | Some("run") => bench_run(runs),
         Some("smoothing") => smoothing(),
         Some("contrast") => contrast(),
+        Some("stages") => {
+            // For profilers: the in-process stages only, a few times.
+            let dir = std::env::temp_dir().join("mocap-process-bench");
+            std::fs::create_dir_all(&dir).expect("bench dir");
+            let data = std::fs::read(hour_file(&dir)).unwrap();
+            for _ in 0..3 {
+                let c = clean_bytes(&data, "hour.csv", &CleanOptions::default()).unwrap();
+                let p = process(&c, &Body::table1(), &PipelineConfig::default(), &mut Quiet).unwrap();
+                let mut sink = Vec::with_capacity(128 << 20);
+                mocap_process::output::write_csv(&p, &mut sink, &mut |_| {}).unwrap();
+            }
+        }
         Some(other) => {
             eprintln!("unknown mode {other:?}: run | smoothing | contrast");
             std::process::exit(2);

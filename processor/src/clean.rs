@@ -168,6 +168,12 @@ fn excerpt(line: &[u8]) -> String {
     s
 }
 
+/// String equality for short ids without a `memcmp` call (this runs once per line).
+#[inline]
+fn same(a: &str, b: &str) -> bool {
+    a.len() == b.len() && a.bytes().zip(b.bytes()).all(|(x, y)| x == y)
+}
+
 fn sou_index(sous: &mut Vec<SouSeries>, id: &str) -> usize {
     match sous.iter().position(|s| s.id == id) {
         Some(i) => i,
@@ -289,7 +295,11 @@ pub fn clean_bytes_with_progress(
         let rest = &line[comma + 1..];
         let (si, a) = match fast_v1(rest) {
             Some((sou, a)) => {
-                let si = if last_sou < sous.len() && sous[last_sou].id == sou { last_sou } else { sou_index(&mut sous, sou) };
+                let si = if last_sou < sous.len() && same(&sous[last_sou].id, sou) {
+                    last_sou
+                } else {
+                    sou_index(&mut sous, sou)
+                };
                 (si, a)
             }
             // Not a plain valid v1 line: the wire crate decides, and names the reason.
@@ -351,7 +361,11 @@ pub fn clean_bytes_with_progress(
         for s in &mut sous {
             let n = s.t_ms.iter().take_while(|&&t| t < cut).count();
             for k in 0..n {
-                dropped.push(Dropped { line: s.line[k] as usize, reason: DropReason::SkipSeconds, text: String::new() });
+                dropped.push(Dropped {
+                    line: s.line[k] as usize,
+                    reason: DropReason::SkipSeconds,
+                    text: String::new(),
+                });
             }
             s.t_ms.drain(..n);
             s.angles.drain(..n);

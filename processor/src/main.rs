@@ -13,7 +13,11 @@ use mocap_process::smooth::SmoothSpec;
 use mocap_process::{output, plot, summary};
 
 #[derive(Parser)]
-#[command(name = "mocap-process", version, about = "Post-processing of thesis-format SOU logs: clean, summarise, relative rotations, T-pose, smoothing, resampling")]
+#[command(
+    name = "mocap-process",
+    version,
+    about = "Post-processing of thesis-format SOU logs: clean, summarise, relative rotations, T-pose, smoothing, resampling"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -108,7 +112,10 @@ struct PipeArgs {
 }
 
 fn parse_triple(s: &str) -> Result<[f64; 3], String> {
-    let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>().map_err(|_| format!("{x:?} is not a number"))).collect::<Result<_, _>>()?;
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>().map_err(|_| format!("{x:?} is not a number")))
+        .collect::<Result<_, _>>()?;
     match v.as_slice() {
         [a, b, c] if v.iter().all(|x| x.is_finite() && *x >= 0.0) => Ok([*a, *b, *c]),
         _ => Err(format!("{s:?}: want three finite numbers ≥ 0, PITCH,ROLL,YAW")),
@@ -167,7 +174,11 @@ fn load(input: &InputArgs, bar: &mut Bar) -> Result<Cleaned> {
     let path = raw_path(&input.input);
     let origin = path.display().to_string();
     let data = std::fs::read(&path).with_context(|| format!("{origin}: cannot read"))?;
-    let opts = CleanOptions { skip_lines: input.skip_lines, skip_seconds: input.skip_seconds, drop_backwards: input.drop_backwards };
+    let opts = CleanOptions {
+        skip_lines: input.skip_lines,
+        skip_seconds: input.skip_seconds,
+        drop_backwards: input.drop_backwards,
+    };
     bar.stage("clean", data.len() as u64);
     let mut done = 0u64;
     let cleaned = clean_bytes_with_progress(&data, &origin, &opts, &mut |pos| {
@@ -198,7 +209,9 @@ fn config(p: &PipeArgs, keep_raw: bool) -> PipelineConfig {
         RelArg::Euler => RelativeMode::Euler,
     };
     let smooth = p.smooth.clone().unwrap_or_else(|| match (relative, SmoothSpec::default_spec()) {
-        (RelativeMode::Euler, SmoothSpec::QuatGaussian { sigma }) => SmoothSpec::Gaussian { x: sigma, y: sigma, z: sigma },
+        (RelativeMode::Euler, SmoothSpec::QuatGaussian { sigma }) => {
+            SmoothSpec::Gaussian { x: sigma, y: sigma, z: sigma }
+        }
         (_, s) => s,
     });
     PipelineConfig { relative, tpose: p.tpose, smooth, rate: p.rate, keep_raw }
@@ -214,7 +227,6 @@ fn main() -> std::process::ExitCode {
         }
     }
 }
-
 
 fn run(cli: Cli) -> Result<()> {
     let mut bar = Bar::new();
@@ -243,7 +255,9 @@ fn run(cli: Cli) -> Result<()> {
                 let mut w = stdout.lock();
                 output::write_csv(&p, &mut w, &mut tick).context("writing stdout")?;
             } else {
-                let mut f = std::io::BufWriter::new(std::fs::File::create(&out).with_context(|| format!("{}: cannot create", out.display()))?);
+                let mut f = std::io::BufWriter::new(
+                    std::fs::File::create(&out).with_context(|| format!("{}: cannot create", out.display()))?,
+                );
                 output::write_csv(&p, &mut f, &mut tick).with_context(|| format!("{}: cannot write", out.display()))?;
                 f.flush()?;
             }
@@ -261,7 +275,8 @@ fn run(cli: Cli) -> Result<()> {
             let p = process(&c, &b, &cfg, &mut bar)?;
             bar.finish();
             warn_ignored(&p.ignored_sous, &c.origin);
-            let files = plot::plot_all(&c, &p, &dir).with_context(|| format!("{}: cannot write plots", dir.display()))?;
+            let files =
+                plot::plot_all(&c, &p, &dir).with_context(|| format!("{}: cannot write plots", dir.display()))?;
             eprintln!("mocap-process: wrote {} SVG files and index.html to {}", files, dir.display());
         }
     }
@@ -286,4 +301,3 @@ fn warn_spread(p: &mocap_process::Processed, b: &Body) {
         }
     }
 }
-

@@ -14,7 +14,8 @@ use crate::pipeline::Processed;
 pub const HEADER: &str = "t_ms,node,parent,qw,qx,qy,qz,yaw,pitch,roll";
 
 /// "00" "01" … "99".
-const DIGITS2: &[u8; 200] = b"0001020304050607080910111213141516171819202122232425262728293031323334353637383940414243444546474849\
+const DIGITS2: &[u8; 200] =
+    b"0001020304050607080910111213141516171819202122232425262728293031323334353637383940414243444546474849\
 5051525354555657585960616263646566676869707172737475767778798081828384858687888990919293949596979899";
 
 const POW: [f64; 10] = [1.0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9];
@@ -197,41 +198,39 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
             tied.extend_from_slice(&groups[g0]);
         }
         for &i in &tied {
-        let j = next[group_of[i]];
-        let n = &p.nodes[i];
-        let q = n.q[j].quaternion();
-        let e = n.euler[j];
-        row.n = 0;
-        row.overflow = false;
-        row.fixed::<3>(t);
-        row.byte(b',');
-        row.name(&padded[i].0);
-        row.byte(b',');
-        row.name(&padded[i].1);
-        for v in [q.w, q.i, q.j, q.k] {
+            let j = next[group_of[i]];
+            let n = &p.nodes[i];
+            let q = n.q[j].quaternion();
+            let e = n.euler[j];
+            row.n = 0;
+            row.overflow = false;
+            row.fixed::<3>(t);
             row.byte(b',');
-            row.fixed::<7>(v);
-        }
-        for v in e {
+            row.name(&padded[i].0);
             row.byte(b',');
-            row.fixed::<4>(v);
-        }
-        row.byte(b'\n');
-        if row.overflow {
-            // A row longer than the stack buffer (absurd values): the standard formatter.
-            buf.extend_from_slice(
-                format!(
-                    "{t:.3},{},{},{:.7},{:.7},{:.7},{:.7},{:.4},{:.4},{:.4}\n",
-                    names[i].0,
-                    names[i].1,
-                    q.w, q.i, q.j, q.k, e[0], e[1], e[2]
-                )
-                .as_bytes(),
-            );
-        } else {
-            buf.extend_from_slice(&row.b[..row.n]);
-        }
-        rows += 1;
+            row.name(&padded[i].1);
+            for v in [q.w, q.i, q.j, q.k] {
+                row.byte(b',');
+                row.fixed::<7>(v);
+            }
+            for v in e {
+                row.byte(b',');
+                row.fixed::<4>(v);
+            }
+            row.byte(b'\n');
+            if row.overflow {
+                // A row longer than the stack buffer (absurd values): the standard formatter.
+                buf.extend_from_slice(
+                    format!(
+                        "{t:.3},{},{},{:.7},{:.7},{:.7},{:.7},{:.4},{:.4},{:.4}\n",
+                        names[i].0, names[i].1, q.w, q.i, q.j, q.k, e[0], e[1], e[2]
+                    )
+                    .as_bytes(),
+                );
+            } else {
+                buf.extend_from_slice(&row.b[..row.n]);
+            }
+            rows += 1;
         }
         for (g, nodes) in groups.iter().enumerate() {
             if p.nodes[nodes[0]].t_ms.get(next[g]) == Some(&t) {
@@ -271,7 +270,11 @@ mod tests {
             raw: None,
         };
         let p = Processed {
-            nodes: vec![node("A0_0", None, &[0.0, 10.0]), node("B0_0", Some("A0_0"), &[0.0, 5.0, 10.0]), node("A0_1", Some("A0_0"), &[0.0, 10.0])],
+            nodes: vec![
+                node("A0_0", None, &[0.0, 10.0]),
+                node("B0_0", Some("A0_0"), &[0.0, 5.0, 10.0]),
+                node("A0_1", Some("A0_0"), &[0.0, 10.0]),
+            ],
             ignored_sous: vec![],
             calibration: None,
         };
@@ -286,7 +289,10 @@ mod tests {
                 format!("{}@{}", f[1], f[0])
             })
             .collect();
-        assert_eq!(order, ["A0_0@0.000", "B0_0@0.000", "A0_1@0.000", "B0_0@5.000", "A0_0@10.000", "B0_0@10.000", "A0_1@10.000"]);
+        assert_eq!(
+            order,
+            ["A0_0@0.000", "B0_0@0.000", "A0_1@0.000", "B0_0@5.000", "A0_0@10.000", "B0_0@10.000", "A0_1@10.000"]
+        );
     }
 
     #[test]
@@ -302,7 +308,10 @@ mod tests {
                 let (a, b): (f64, f64) = (want.parse().unwrap(), got.parse().unwrap());
                 assert!((a - b).abs() <= 1.5 * 10f64.powi(-(d as i32)), "{v} {d}: {want} vs {got}");
                 assert_eq!(got.split('.').nth(1).map(str::len), Some(d as usize), "{got}");
-                assert!(!(got.starts_with('-') && got[1..].bytes().all(|b| b == b'0' || b == b'.')), "negative zero {got}");
+                assert!(
+                    !(got.starts_with('-') && got[1..].bytes().all(|b| b == b'0' || b == b'.')),
+                    "negative zero {got}"
+                );
             }
         }
     }

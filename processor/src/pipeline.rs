@@ -35,7 +35,13 @@ pub struct PipelineConfig {
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        PipelineConfig { relative: RelativeMode::Quat, tpose: None, smooth: SmoothSpec::default_spec(), rate: None, keep_raw: false }
+        PipelineConfig {
+            relative: RelativeMode::Quat,
+            tpose: None,
+            smooth: SmoothSpec::default_spec(),
+            rate: None,
+            keep_raw: false,
+        }
     }
 }
 
@@ -130,20 +136,26 @@ pub fn absolute<'a>(c: &'a Cleaned, body: &Body) -> Result<(Vec<AbsTrack<'a>>, V
 /// `q_parent⁻¹ ⊗ q_child` for every node (the anchor keeps its own rotation), the parent interpolated
 /// at the child's stamps when it belongs to another SOU.
 pub fn quat_relative(body: &Body, abs: &[AbsTrack]) -> Vec<Vec<Rot>> {
-    (0..abs.len())
-        .map(|i| match body.parent_index(i) {
-            None => abs[i].q.clone(),
-            Some(p) => {
-                let (a, b) = (&abs[p], &abs[i]);
-                if a.sou == b.sou {
-                    a.q.iter().zip(&b.q).map(|(qp, qc)| relative(qp, qc)).collect()
-                } else {
-                    let qp = slerp_at(a.t_ms, &a.q, b.t_ms);
-                    qp.iter().zip(&b.q).map(|(qp, qc)| relative(qp, qc)).collect()
-                }
-            }
-        })
-        .collect()
+    let mut rel: Vec<Vec<Rot>> = abs.iter().map(|a| a.q.clone()).collect();
+    quat_relative_in_place(body, abs.iter().map(|a| (a.sou, a.t_ms)).collect::<Vec<_>>().as_slice(), &mut rel);
+    rel
+}
+
+/// [`quat_relative`] in place: `q[i]` holds node i's absolute rotations on entry, its relative ones on
+/// return. Children are done before their parents (reverse topological order), so every parent is
+/// still absolute when its children read it.
+pub fn quat_relative_in_place(body: &Body, stamps: &[(usize, &[f64])], q: &mut [Vec<Rot>]) {
+    for i in (0..q.len()).rev() {
+        let Some(p) = body.parent_index(i) else { continue };
+        let (before, after) = q.split_at_mut(i);
+        let (parent, child) = (&before[p], &mut after[0]);
+        if stamps[p].0 == stamps[i].0 {
+            child.iter_mut().zip(parent).for_each(|(c, qp)| *c = relative(qp, c));
+        } else {
+            let qp = slerp_at(stamps[p].1, parent, stamps[i].1);
+            child.iter_mut().zip(&qp).for_each(|(c, qp)| *c = relative(qp, c));
+        }
+    }
 }
 
 /// The thesis's per-axis subtraction (Listing 1): child angles − the parent's latest angles at or
@@ -195,7 +207,9 @@ fn smooth_euler(e: &[[f64; 3]], spec: &SmoothSpec, planner: &mut RealFftPlanner<
             // yaw is about z, pitch about y, roll about x.
             [gaussian_angles(&axis(0), *z), gaussian_angles(&axis(1), *y), gaussian_angles(&axis(2), *x)]
         }
-        SmoothSpec::Fft { threshold, keep } => std::array::from_fn(|k| fft_angles(&axis(k), *threshold, *keep, planner)),
+        SmoothSpec::Fft { threshold, keep } => {
+            std::array::from_fn(|k| fft_angles(&axis(k), *threshold, *keep, planner))
+        }
         _ => return e.to_vec(),
     };
     (0..e.len()).map(|i| [axes[0][i], axes[1][i], axes[2][i]]).collect()
@@ -219,7 +233,12 @@ pub fn hemisphere_continuous(q: &mut [Rot]) {
 }
 
 /// Runs the whole pipeline on cleaned data.
-pub fn process(c: &Cleaned, body: &Body, cfg: &PipelineConfig, progress: &mut dyn Progress) -> Result<Processed, ProcessError> {
+pub fn process(
+    c: &Cleaned,
+    body: &Body,
+    cfg: &PipelineConfig,
+    progress: &mut dyn Progress,
+) -> Result<Processed, ProcessError> {
     if let Some((s, e)) = cfg.tpose {
         if !(s.is_finite() && e.is_finite() && 0.0 <= s && s <= e) {
             return Err(ProcessError::TposeRange { start: s, end: e });
@@ -263,7 +282,9 @@ pub fn process(c: &Cleaned, body: &Body, cfg: &PipelineConfig, progress: &mut dy
                 }
                 calibration = Some(cal);
             }
-            rot = quat_relative(body, &abs);
+            let stamps: Vec<(usize, &[f64])> = abs.iter().map(|a| (a.sou, a.t_ms)).collect();
+            rot = abs.iter_mut().map(|a| std::mem::take(&mut a.q)).collect();
+            quat_relative_in_place(body, &stamps, &mut rot);
         }
         RelativeMode::Euler => {
             ang = euler_relative(c, body, &abs);

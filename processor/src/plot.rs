@@ -110,15 +110,40 @@ pub fn line_chart(title: &str, xlabel: &str, ylabel: &str, series: &[Series]) ->
     );
     for t in ticks(x0, x1) {
         let x = sx(t);
-        let _ = writeln!(s, r##"<line x1="{x:.1}" y1="{T}" x2="{x:.1}" y2="{}" stroke="#ddd"/><text x="{x:.1}" y="{}" text-anchor="middle">{}</text>"##, H - B, H - B + 16.0, fmt_tick(t));
+        let _ = writeln!(
+            s,
+            r##"<line x1="{x:.1}" y1="{T}" x2="{x:.1}" y2="{}" stroke="#ddd"/><text x="{x:.1}" y="{}" text-anchor="middle">{}</text>"##,
+            H - B,
+            H - B + 16.0,
+            fmt_tick(t)
+        );
     }
     for t in ticks(y0, y1) {
         let y = sy(t);
-        let _ = writeln!(s, r##"<line x1="{L}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##, W - R, L - 6.0, y + 4.0, fmt_tick(t));
+        let _ = writeln!(
+            s,
+            r##"<line x1="{L}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##,
+            W - R,
+            L - 6.0,
+            y + 4.0,
+            fmt_tick(t)
+        );
     }
-    let _ = writeln!(s, r##"<rect x="{L}" y="{T}" width="{}" height="{}" fill="none" stroke="#444"/>"##, W - L - R, H - T - B);
-    let _ = writeln!(s, r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#, (L + W - R) / 2.0, H - 12.0, esc(xlabel));
-    let _ = writeln!(s, r#"<text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">{}</text>"#, (T + H - B) / 2.0, (T + H - B) / 2.0, esc(ylabel));
+    let _ = writeln!(
+        s,
+        r##"<rect x="{L}" y="{T}" width="{}" height="{}" fill="none" stroke="#444"/>"##,
+        W - L - R,
+        H - T - B
+    );
+    let _ =
+        writeln!(s, r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#, (L + W - R) / 2.0, H - 12.0, esc(xlabel));
+    let _ = writeln!(
+        s,
+        r#"<text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">{}</text>"#,
+        (T + H - B) / 2.0,
+        (T + H - B) / 2.0,
+        esc(ylabel)
+    );
     for (k, ser) in series.iter().enumerate() {
         let p = decimate(&ser.points, (W - L - R) as usize);
         let mut d = String::with_capacity(p.len() * 14);
@@ -168,7 +193,14 @@ pub fn bar_chart(title: &str, ylabel: &str, bars: &[(String, f64)]) -> String {
     );
     for t in ticks(0.0, ymax) {
         let y = sy(t);
-        let _ = writeln!(s, r##"<line x1="{L}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##, W - R, L - 6.0, y + 4.0, fmt_tick(t));
+        let _ = writeln!(
+            s,
+            r##"<line x1="{L}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##,
+            W - R,
+            L - 6.0,
+            y + 4.0,
+            fmt_tick(t)
+        );
     }
     for (i, (name, v)) in bars.iter().enumerate() {
         let x = L + bw * i as f64 + bw * 0.15;
@@ -186,8 +218,19 @@ pub fn bar_chart(title: &str, ylabel: &str, bars: &[(String, f64)]) -> String {
             esc(name)
         );
     }
-    let _ = writeln!(s, r##"<rect x="{L}" y="{T}" width="{}" height="{}" fill="none" stroke="#444"/>"##, W - L - R, H - T - B);
-    let _ = writeln!(s, r#"<text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">{}</text>"#, (T + H - B) / 2.0, (T + H - B) / 2.0, esc(ylabel));
+    let _ = writeln!(
+        s,
+        r##"<rect x="{L}" y="{T}" width="{}" height="{}" fill="none" stroke="#444"/>"##,
+        W - L - R,
+        H - T - B
+    );
+    let _ = writeln!(
+        s,
+        r#"<text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">{}</text>"#,
+        (T + H - B) / 2.0,
+        (T + H - B) / 2.0,
+        esc(ylabel)
+    );
     s.push_str("</svg>\n");
     s
 }
@@ -211,8 +254,16 @@ pub fn plot_all(c: &Cleaned, p: &Processed, dir: &Path) -> std::io::Result<usize
     for n in &p.nodes {
         let Some((rt, re)) = &n.raw else { continue };
         for (k, axis) in AXES.iter().enumerate() {
-            let raw = Series { name: "raw (relative)", color: "#d62728", points: rt.iter().zip(re).map(|(t, e)| (t / 1000.0, e[k])).collect() };
-            let done = Series { name: "processed", color: "#2ca02c", points: n.t_ms.iter().zip(&n.euler).map(|(t, e)| (t / 1000.0, e[k])).collect() };
+            let raw = Series {
+                name: "raw (relative)",
+                color: "#d62728",
+                points: rt.iter().zip(re).map(|(t, e)| (t / 1000.0, e[k])).collect(),
+            };
+            let done = Series {
+                name: "processed",
+                color: "#2ca02c",
+                points: n.t_ms.iter().zip(&n.euler).map(|(t, e)| (t / 1000.0, e[k])).collect(),
+            };
             let title = format!("{} {} (relative to {})", n.id, axis, n.parent.as_deref().unwrap_or("world"));
             write(format!("{}_{axis}.svg", n.id), line_chart(&title, "time (s)", "degrees", &[raw, done]))?;
         }
@@ -225,10 +276,22 @@ pub fn plot_all(c: &Cleaned, p: &Processed, dir: &Path) -> std::io::Result<usize
                     let x: Vec<f64> = re.iter().map(|e| e[k]).collect();
                     let a = amplitude_spectrum(&x, &mut planner);
                     let df = 1.0 / (dt * x.len() as f64);
-                    Series { name: AXES[k], color: colors[k], points: a.iter().enumerate().skip(1).map(|(i, v)| (i as f64 * df, *v)).collect() }
+                    Series {
+                        name: AXES[k],
+                        color: colors[k],
+                        points: a.iter().enumerate().skip(1).map(|(i, v)| (i as f64 * df, *v)).collect(),
+                    }
                 })
                 .collect();
-            write(format!("{}_spectrum.svg", n.id), line_chart(&format!("{} amplitude spectrum (raw)", n.id), "frequency (Hz)", "amplitude (degrees)", &series))?;
+            write(
+                format!("{}_spectrum.svg", n.id),
+                line_chart(
+                    &format!("{} amplitude spectrum (raw)", n.id),
+                    "frequency (Hz)",
+                    "amplitude (degrees)",
+                    &series,
+                ),
+            )?;
         }
     }
     let mut html = String::from("<!doctype html><meta charset=\"utf-8\"><title>mocap-process plots</title>\n");

@@ -22,10 +22,23 @@ use crate::interp::slerp;
 pub enum SmoothSpec {
     None,
     /// Per ZYX Euler axis sigma (samples): `x` for roll (about x), `y` for pitch, `z` for yaw.
-    Gaussian { x: f64, y: f64, z: f64 },
-    Fft { threshold: f64, keep: f64 },
-    QuatGaussian { sigma: f64 },
-    OneEuro { mincutoff: f64, beta: f64, dcutoff: f64 },
+    Gaussian {
+        x: f64,
+        y: f64,
+        z: f64,
+    },
+    Fft {
+        threshold: f64,
+        keep: f64,
+    },
+    QuatGaussian {
+        sigma: f64,
+    },
+    OneEuro {
+        mincutoff: f64,
+        beta: f64,
+        dcutoff: f64,
+    },
 }
 
 impl SmoothSpec {
@@ -101,7 +114,11 @@ impl FromStr for SmoothSpec {
             "fft" => &["threshold", "keep"],
             "quat-gaussian" => &["sigma"],
             "one-euro" => &["mincutoff", "beta", "dcutoff"],
-            _ => return Err(err(format!("unknown filter {kind:?}; one of gaussian, fft, quat-gaussian, one-euro, none"))),
+            _ => {
+                return Err(err(format!(
+                    "unknown filter {kind:?}; one of gaussian, fft, quat-gaussian, one-euro, none"
+                )))
+            }
         };
         for (k, vs) in &kv {
             if !allowed.contains(&k.as_str()) {
@@ -120,7 +137,11 @@ impl FromStr for SmoothSpec {
         Ok(match kind {
             "none" => SmoothSpec::None,
             "gaussian" => {
-                let v = kv.iter().find(|(n, _)| n == "sigma").map(|(_, v)| v.clone()).ok_or_else(|| err("gaussian needs sigma=SX,SY,SZ".into()))?;
+                let v = kv
+                    .iter()
+                    .find(|(n, _)| n == "sigma")
+                    .map(|(_, v)| v.clone())
+                    .ok_or_else(|| err("gaussian needs sigma=SX,SY,SZ".into()))?;
                 match v.as_slice() {
                     [s] => SmoothSpec::Gaussian { x: *s, y: *s, z: *s },
                     [x, y, z] => SmoothSpec::Gaussian { x: *x, y: *y, z: *z },
@@ -388,16 +409,32 @@ mod tests {
     #[test]
     fn spec_parsing() {
         assert_eq!("none".parse::<SmoothSpec>().unwrap(), SmoothSpec::None);
-        assert_eq!("gaussian:sigma=1,2,3".parse::<SmoothSpec>().unwrap(), SmoothSpec::Gaussian { x: 1.0, y: 2.0, z: 3.0 });
+        assert_eq!(
+            "gaussian:sigma=1,2,3".parse::<SmoothSpec>().unwrap(),
+            SmoothSpec::Gaussian { x: 1.0, y: 2.0, z: 3.0 }
+        );
         assert_eq!("gaussian:sigma=2".parse::<SmoothSpec>().unwrap(), SmoothSpec::Gaussian { x: 2.0, y: 2.0, z: 2.0 });
-        assert_eq!("fft:threshold=0.5,keep=0.3".parse::<SmoothSpec>().unwrap(), SmoothSpec::Fft { threshold: 0.5, keep: 0.3 });
+        assert_eq!(
+            "fft:threshold=0.5,keep=0.3".parse::<SmoothSpec>().unwrap(),
+            SmoothSpec::Fft { threshold: 0.5, keep: 0.3 }
+        );
         assert_eq!(
             "one-euro:mincutoff=1.5,beta=0.2".parse::<SmoothSpec>().unwrap(),
             SmoothSpec::OneEuro { mincutoff: 1.5, beta: 0.2, dcutoff: 1.0 }
         );
         assert!(SmoothSpec::default_spec() != SmoothSpec::None);
-        for bad in ["gauss", "gaussian", "gaussian:sigma=1,2", "gaussian:sigma=x", "fft:threshold=2", "quat-gaussian:sigma=-1",
-            "one-euro:mincutoff=0", "gaussian:width=3", "quat-gaussian:sigma=1,2", "fft:keep=nan"] {
+        for bad in [
+            "gauss",
+            "gaussian",
+            "gaussian:sigma=1,2",
+            "gaussian:sigma=x",
+            "fft:threshold=2",
+            "quat-gaussian:sigma=-1",
+            "one-euro:mincutoff=0",
+            "gaussian:width=3",
+            "quat-gaussian:sigma=1,2",
+            "fft:keep=nan",
+        ] {
             assert!(bad.parse::<SmoothSpec>().is_err(), "{bad}");
         }
         let e = "gaussian:width=3".parse::<SmoothSpec>().unwrap_err().to_string();

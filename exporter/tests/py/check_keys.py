@@ -48,7 +48,20 @@ print("max key time error %.2e frames, max Euler step between keys %.3f deg" % (
 assert worst_t < 1e-3, worst_t
 assert worst_jump < 20.0, worst_jump
 
-# 2. evaluated pose at each frame
+# 2. evaluated pose at each frame. Thesis mapping: the channels take the node's ZYX angles continued
+# continuously through wraps and gimbal flips (ZYX here is Blender's 'XYZ' order: X=roll, Y=pitch, Z=yaw).
+from mathutils import Quaternion  # noqa: E402
+zyx, prev = [], {}
+for fr in frames:
+    cur = {}
+    for node, q in fr["q"].items():
+        if node not in prev:
+            y, p, r = (math.radians(v) for v in fr["ypr"][node])
+            prev[node] = Euler((r, p, y), "XYZ")
+        e = Quaternion(q).to_euler("XYZ", prev[node])
+        prev[node] = e
+        cur[node] = (math.degrees(e.z), math.degrees(e.y), math.degrees(e.x))
+    zyx.append(cur)
 worst = 0.0
 for k, fr in enumerate(frames):
     f = fr["t_ms"] / (1000.0 / fps)
@@ -61,7 +74,7 @@ for k, fr in enumerate(frames):
                 s = "".join(e[axis].split())
                 sign = 1.0 if s[0] == "+" else -1.0
                 src = "%s_%d" % (node.split("_")[0], int(s[-1]) - 1)
-                vals.append(sign * math.radians(fr["ypr"][src][("yaw", "pitch", "roll").index(s[1:-1])]))
+                vals.append(sign * math.radians(zyx[k][src][("yaw", "pitch", "roll").index(s[1:-1])]))
             exp = Euler(vals, "XYZ").to_matrix()
             got = arm.pose.bones[bones[node]].matrix_basis.to_3x3()
             worst = max(worst, rigcheck.angle_deg(got, exp))

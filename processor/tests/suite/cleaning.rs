@@ -116,9 +116,11 @@ fn bad_input_is_a_clear_error() {
     assert!(matches!(e, CleanError::Backwards { line: 3, .. }), "{e:?}");
     let msg = e.to_string();
     assert!(msg.contains("back.csv:3") && msg.contains("N0") && msg.contains("backwards"), "{msg}");
-    let c = clean_bytes(back.as_bytes(), "back.csv", &CleanOptions { drop_backwards: true, ..Default::default() }).unwrap();
+    let c =
+        clean_bytes(back.as_bytes(), "back.csv", &CleanOptions { drop_backwards: true, ..Default::default() }).unwrap();
     assert_eq!(c.dropped[0].reason, DropReason::TimeBackwards);
-    assert!(clean_bytes(b"0,N0,1,0,0,0,0,0\n", "x", &CleanOptions { skip_seconds: f64::NAN, ..Default::default() }).is_err());
+    assert!(clean_bytes(b"0,N0,1,0,0,0,0,0\n", "x", &CleanOptions { skip_seconds: f64::NAN, ..Default::default() })
+        .is_err());
 }
 
 /// The fast path accepts exactly what the wire crate's parser accepts, with the same numbers.
@@ -142,7 +144,9 @@ fn fast_path_agrees_with_the_wire_parser() {
                     0 if pos < s.len() => {
                         s.remove(pos);
                     }
-                    1 if pos < s.len() => s[pos] = junk[rng.next_u64() as usize % junk.len()].chars().next().unwrap_or('1'),
+                    1 if pos < s.len() => {
+                        s[pos] = junk[rng.next_u64() as usize % junk.len()].chars().next().unwrap_or('1')
+                    }
                     _ => {
                         for c in junk[rng.next_u64() as usize % junk.len()].chars().rev() {
                             s.insert(pos, c);
@@ -160,7 +164,9 @@ fn fast_path_agrees_with_the_wire_parser() {
                     assert_eq!([a[3], a[4], a[5]], [yaw, pitch, roll], "{line:?}");
                 }
                 (None, Err(_)) | (None, Ok(None)) => {}
-                (None, Ok(Some(p))) => assert_ne!(p.format, mocap_wire::LineFormat::V1, "fast path rejects a valid line {line:?}"),
+                (None, Ok(Some(p))) => {
+                    assert_ne!(p.format, mocap_wire::LineFormat::V1, "fast path rejects a valid line {line:?}")
+                }
                 (Some(_), _) => panic!("fast path accepts {line:?}, the wire parser says {slow:?}"),
             }
             checked += 1;
