@@ -87,9 +87,9 @@ def build():
 
     cam_data = bpy.data.cameras.new("Camera")
     cam_data.type = "ORTHO"
-    cam_data.ortho_scale = 2.3
+    cam_data.ortho_scale = 2.6
     cam = bpy.data.objects.new("Camera", cam_data)
-    cam.location = (0, -6, 0.95)
+    cam.location = (0, -6, 1.05)
     cam.rotation_euler = (1.5707963267948966, 0, 0)
     scene.collection.objects.link(cam)
     scene.camera = cam

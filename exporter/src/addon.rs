@@ -6,12 +6,30 @@ use std::io::{self, Write};
 
 /// (path inside the zip, contents).
 pub const FILES: &[(&str, &str)] = &[
-    ("mocap_live/__init__.py", include_str!("../blender_addon/mocap_live/__init__.py")),
-    ("mocap_live/blender_manifest.toml", include_str!("../blender_addon/mocap_live/blender_manifest.toml")),
-    ("mocap_live/postcard.py", include_str!("../blender_addon/mocap_live/postcard.py")),
-    ("mocap_live/rigmap.py", include_str!("../blender_addon/mocap_live/rigmap.py")),
-    ("mocap_live/live.py", include_str!("../blender_addon/mocap_live/live.py")),
-    ("mocap_live/demo_mapping.json", include_str!("../demo/demo_mapping.json")),
+    (
+        "mocap_live/__init__.py",
+        include_str!("../blender_addon/mocap_live/__init__.py"),
+    ),
+    (
+        "mocap_live/blender_manifest.toml",
+        include_str!("../blender_addon/mocap_live/blender_manifest.toml"),
+    ),
+    (
+        "mocap_live/postcard.py",
+        include_str!("../blender_addon/mocap_live/postcard.py"),
+    ),
+    (
+        "mocap_live/rigmap.py",
+        include_str!("../blender_addon/mocap_live/rigmap.py"),
+    ),
+    (
+        "mocap_live/live.py",
+        include_str!("../blender_addon/mocap_live/live.py"),
+    ),
+    (
+        "mocap_live/demo_mapping.json",
+        include_str!("../demo/demo_mapping.json"),
+    ),
 ];
 
 fn crc32(data: &[u8]) -> u32 {
@@ -19,7 +37,11 @@ fn crc32(data: &[u8]) -> u32 {
     for &b in data {
         c ^= b as u32;
         for _ in 0..8 {
-            c = if c & 1 != 0 { (c >> 1) ^ 0xEDB8_8320 } else { c >> 1 };
+            c = if c & 1 != 0 {
+                (c >> 1) ^ 0xEDB8_8320
+            } else {
+                c >> 1
+            };
         }
     }
     !c

@@ -9,7 +9,11 @@ use mocap_body::Body;
 use mocap_export::{addon, blender, bvh, demo, mapping, passthrough, Mapping, Motion};
 
 #[derive(Parser)]
-#[command(name = "mocap-export", version, about = "Export processed motion to Blender, BVH, CSV or JSON")]
+#[command(
+    name = "mocap-export",
+    version,
+    about = "Export processed motion to Blender, BVH, CSV or JSON"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -139,7 +143,17 @@ fn create(path: &Path) -> Result<File> {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::Blender { input, mapping, output, fps, render, render_frame, armature, body, bones } => {
+        Cmd::Blender {
+            input,
+            mapping,
+            output,
+            fps,
+            render,
+            render_frame,
+            armature,
+            body,
+            bones,
+        } => {
             let body = load_body(&body)?;
             let map = load_mapping(&mapping, &body, &bones)?;
             let motion = Motion::load(&input)?;
@@ -152,7 +166,11 @@ fn run(cli: Cli) -> Result<()> {
             };
             let stats = blender::write_script(&motion, &map, &opts, create(&output)?)?;
             if !stats.unmatched_nodes.is_empty() {
-                eprintln!("warning: mapped nodes without samples in {}: {:?}", input.display(), stats.unmatched_nodes);
+                eprintln!(
+                    "warning: mapped nodes without samples in {}: {:?}",
+                    input.display(),
+                    stats.unmatched_nodes
+                );
             }
             eprintln!(
                 "{}: {} bones, {} keys, frames {}..{} at {fps} fps",
@@ -163,36 +181,64 @@ fn run(cli: Cli) -> Result<()> {
                 stats.frame_end
             );
         }
-        Cmd::Bvh { input, output, fps, body, joint_names } => {
+        Cmd::Bvh {
+            input,
+            output,
+            fps,
+            body,
+            joint_names,
+        } => {
             let body = load_body(&body)?;
             let motion = Motion::load(&input)?;
             let joint_names = match joint_names {
                 Names::Segments => bvh::JointNames::Segments,
                 Names::Nodes => bvh::JointNames::Nodes,
             };
-            let g = bvh::write_bvh(&body, &motion, &bvh::BvhOptions { fps, joint_names }, create(&output)?)?;
+            let g = bvh::write_bvh(
+                &body,
+                &motion,
+                &bvh::BvhOptions { fps, joint_names },
+                create(&output)?,
+            )?;
             eprintln!(
                 "{}: {} frames, frame time {:.10} s{}",
                 output.display(),
                 g.t_ms.len(),
                 g.frame_time,
-                if g.resampled { " (resampled by SLERP)" } else { "" }
+                if g.resampled {
+                    " (resampled by SLERP)"
+                } else {
+                    ""
+                }
             );
         }
-        Cmd::Csv { input, output, fps } => passthrough::write_csv(&Motion::load(&input)?, check_fps(fps)?, create(&output)?)?,
-        Cmd::Json { input, output, fps } => passthrough::write_json(&Motion::load(&input)?, check_fps(fps)?, create(&output)?)?,
-        Cmd::CheckMapping { mapping, body, bones } => {
+        Cmd::Csv { input, output, fps } => {
+            passthrough::write_csv(&Motion::load(&input)?, check_fps(fps)?, create(&output)?)?
+        }
+        Cmd::Json { input, output, fps } => {
+            passthrough::write_json(&Motion::load(&input)?, check_fps(fps)?, create(&output)?)?
+        }
+        Cmd::CheckMapping {
+            mapping,
+            body,
+            bones,
+        } => {
             let body = load_body(&body)?;
             let m = load_mapping(&mapping, &body, &bones)?;
             println!(
                 "{}: ok, {} format, {} entries",
                 mapping.display(),
-                if m.thesis { "thesis link-file" } else { "native" },
+                if m.thesis {
+                    "thesis link-file"
+                } else {
+                    "native"
+                },
                 m.entries.len()
             );
         }
         Cmd::DemoRig { output } => {
-            std::fs::create_dir_all(&output).with_context(|| format!("cannot create {}", output.display()))?;
+            std::fs::create_dir_all(&output)
+                .with_context(|| format!("cannot create {}", output.display()))?;
             for (name, text) in [
                 ("make_demo_rig.py", demo::RIG_SCRIPT),
                 ("demo_mapping.json", demo::NATIVE_MAPPING),
@@ -200,7 +246,8 @@ fn run(cli: Cli) -> Result<()> {
                 ("demo_bones.txt", &(demo::BONES.join("\n") + "\n")),
             ] {
                 let p = output.join(name);
-                std::fs::write(&p, text).with_context(|| format!("cannot write {}", p.display()))?;
+                std::fs::write(&p, text)
+                    .with_context(|| format!("cannot write {}", p.display()))?;
             }
             eprintln!("wrote {}; build the rig with: blender -b --python {}/make_demo_rig.py -- demo_rig.blend", output.display(), output.display());
         }

@@ -131,8 +131,8 @@ impl Cleaned {
 pub enum CleanError {
     #[error("{origin}: cannot read: {source}")]
     Io { origin: String, source: std::io::Error },
-    #[error("{origin}: no clean samples ({lines} lines read, {dropped} dropped; see --report)")]
-    Empty { origin: String, lines: usize, dropped: usize },
+    #[error("{origin}: no clean samples ({lines} lines read, {dropped} dropped: {reasons})")]
+    Empty { origin: String, lines: usize, dropped: usize, reasons: String },
     #[error(
         "{origin}:{line}: SOU {sou}: time goes backwards ({t} ms after {prev} ms at line {prev_line}); \
          pass --drop-backwards to drop such lines instead"
@@ -260,7 +260,7 @@ pub fn clean_bytes_with_progress(
             }
         };
         lineno += 1;
-        if lineno % 65536 == 0 {
+        if lineno & 0xffff == 0 {
             progress(pos);
         }
         let line = raw.strip_suffix(b"\r").unwrap_or(raw);
@@ -364,7 +364,7 @@ pub fn clean_bytes_with_progress(
                 dropped.push(Dropped {
                     line: s.line[k] as usize,
                     reason: DropReason::SkipSeconds,
-                    text: String::new(),
+                    text: format!("(t_ms {})", s.t_ms[k]),
                 });
             }
             s.t_ms.drain(..n);
@@ -376,7 +376,22 @@ pub fn clean_bytes_with_progress(
     }
     let t0 = sous.iter().filter_map(|s| s.t_ms.first().copied()).fold(f64::INFINITY, f64::min);
     if !t0.is_finite() {
-        return Err(CleanError::Empty { origin: origin.to_string(), lines: lineno, dropped: dropped.len() });
+        let mut counts: Vec<(String, usize)> = Vec::new();
+        for d in &dropped {
+            let r = d.reason.to_string();
+            match counts.iter_mut().find(|(k, _)| *k == r) {
+                Some((_, n)) => *n += 1,
+                None => counts.push((r, 1)),
+            }
+        }
+        let reasons = if counts.is_empty() {
+            "the input is empty".to_string()
+        } else {
+            let first = &dropped[0];
+            let list: Vec<String> = counts.iter().map(|(r, n)| format!("{n} {r}")).collect();
+            format!("{}; the first, line {}: {:?}", list.join(", "), first.line, first.text)
+        };
+        return Err(CleanError::Empty { origin: origin.to_string(), lines: lineno, dropped: dropped.len(), reasons });
     }
     for s in &mut sous {
         s.t_ms.iter_mut().for_each(|t| *t -= t0);

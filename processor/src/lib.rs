@@ -7,6 +7,7 @@
 //! [`error_budget`] its Table 7, [`plot`] draws SVG figures, [`synth`] renders known truth for tests.
 //!
 //! Causal pieces work one sample at a time for live use: [`smooth::OneEuroRot`],
+//! [`smooth::QuatGaussianLag`] (fixed lag, equal to the offline quat-gaussian),
 //! [`tpose::Calibration::apply`], [`interp::Unwrapper`], [`interp::slerp`].
 //!
 //! Conventions are `mocap_body::rotation`'s: unit quaternions w-first mapping the segment frame to its

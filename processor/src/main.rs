@@ -185,7 +185,6 @@ fn load(input: &InputArgs, bar: &mut Bar) -> Result<Cleaned> {
         bar.advance(pos as u64 - done);
         done = pos as u64;
     });
-    // Report dropped lines even when cleaning fails afterwards.
     let cleaned = cleaned?;
     if input.report {
         bar.finish();

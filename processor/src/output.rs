@@ -52,7 +52,7 @@ impl Row {
     fn fixed<const DEC: usize>(&mut self, v: f64) {
         let dec = DEC;
         let r = v.abs() * POW[dec];
-        if !(r < 9.0e15) || self.n + 40 > self.b.len() {
+        if !r.is_finite() || r >= 9.0e15 || self.n + 40 > self.b.len() {
             self.bytes(format!("{v:.dec$}").as_bytes());
             return;
         }
@@ -104,7 +104,7 @@ impl Row {
 
     /// A short name padded to 32 bytes: one fixed-size copy, then the cursor moves by its length.
     #[inline]
-    fn name(&mut self, padded: &([u8; 32], usize)) {
+    fn name(&mut self, padded: &Padded) {
         if padded.1 > 32 || self.n + 32 > self.b.len() {
             self.overflow = true;
             return;
@@ -114,7 +114,10 @@ impl Row {
     }
 }
 
-fn pad(s: &str) -> ([u8; 32], usize) {
+/// A name in 32 bytes and its length (`usize::MAX` if it does not fit).
+type Padded = ([u8; 32], usize);
+
+fn pad(s: &str) -> Padded {
     let mut b = [0u8; 32];
     let n = s.len().min(32);
     b[..n].copy_from_slice(&s.as_bytes()[..n]);
@@ -148,7 +151,7 @@ pub fn push_fixed(buf: &mut Vec<u8>, v: f64, dec: u32) {
 pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)) -> io::Result<()> {
     // Row order: by time, then node order. Each node's series is sorted: merge them.
     let names: Vec<(&str, &str)> = p.nodes.iter().map(|n| (n.id.as_str(), n.parent.as_deref().unwrap_or(""))).collect();
-    let padded: Vec<(([u8; 32], usize), ([u8; 32], usize))> = names.iter().map(|(a, b)| (pad(a), pad(b))).collect();
+    let padded: Vec<(Padded, Padded)> = names.iter().map(|(a, b)| (pad(a), pad(b))).collect();
     // Nodes with identical time stamps (the two of one SOU; every node after resampling) form a group
     // that advances together: the merge compares groups, not nodes.
     let mut groups: Vec<Vec<usize>> = Vec::new();
@@ -322,7 +325,7 @@ mod tests {
         assert_eq!(f(-0.00001, 3), "0.000");
         assert_eq!(f(-1.5, 4), "-1.5000");
         assert_eq!(f(123.45678, 4), "123.4568");
-        assert_eq!(f(0.7071067811865476, 7), "0.7071068");
+        assert_eq!(f(std::f64::consts::FRAC_1_SQRT_2, 7), "0.7071068");
         assert_eq!(f(-0.0000001, 7), "-0.0000001");
         assert_eq!(f(1234567.0, 0), "1234567");
         assert_eq!(f(1e300, 2), format!("{:.2}", 1e300));

@@ -45,6 +45,9 @@ impl Default for PipelineConfig {
     }
 }
 
+/// Time stamps (ms) and `[yaw, pitch, roll]` angles (degrees) of one node.
+pub type RawAngles = (Vec<f64>, Vec<[f64; 3]>);
+
 /// One node's output series.
 #[derive(Debug, Clone)]
 pub struct NodeTrack {
@@ -61,7 +64,7 @@ pub struct NodeTrack {
     pub euler: Vec<[f64; 3]>,
     /// With `keep_raw`: the relative angles before smoothing and resampling, at the node's own stamps,
     /// unwrapped.
-    pub raw: Option<(Vec<f64>, Vec<[f64; 3]>)>,
+    pub raw: Option<RawAngles>,
 }
 
 #[derive(Debug, Clone)]
@@ -276,7 +279,12 @@ pub fn process(
                     }
                     win.push(&a.q[r]);
                 }
-                let cal = Calibration::from_samples(&win).expect("every window is non-empty");
+                let cal = Calibration::from_samples(&win).map_err(|i| ProcessError::TposeEmpty {
+                    origin: c.origin.clone(),
+                    node: body.nodes()[i].id.clone(),
+                    start: tp.0,
+                    end: tp.1,
+                })?;
                 for (i, a) in abs.iter_mut().enumerate() {
                     a.q.iter_mut().for_each(|q| *q = cal.apply(i, q));
                 }
@@ -307,7 +315,7 @@ pub fn process(
     progress.advance(n);
 
     let times: Vec<Vec<f64>> = abs.iter().map(|a| a.t_ms.to_vec()).collect();
-    let raw: Vec<Option<(Vec<f64>, Vec<[f64; 3]>)>> = (0..abs.len())
+    let raw: Vec<Option<RawAngles>> = (0..abs.len())
         .map(|i| {
             cfg.keep_raw.then(|| {
                 let mut e = if cfg.relative == RelativeMode::Quat { to_euler(&rot[i]) } else { ang[i].clone() };

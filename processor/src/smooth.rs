@@ -272,7 +272,7 @@ pub fn fft_filter(x: &[f64], threshold: f64, keep: f64, planner: &mut RealFftPla
     }
     // A real signal's DC (and, for even n, Nyquist) bin is real; irfft ignores their imaginary parts.
     spec[0].im = 0.0;
-    if n % 2 == 0 {
+    if n & 1 == 0 {
         let last = spec.len() - 1;
         spec[last].im = 0.0;
     }
@@ -349,6 +349,98 @@ pub fn quat_gaussian(q: &[Rot], sigma: f64) -> Vec<Rot> {
             }
         })
         .collect()
+}
+
+/// [`quat_gaussian`] as a fixed-lag causal stage for live use: each sample comes out `lag_samples()`
+/// samples after it went in; [`QuatGaussianLag::flush`] returns the rest at the end of a stream. The
+/// outputs equal the offline [`quat_gaussian`] of the whole series (the left edge is reflected the
+/// same way; the right edge only at `flush`).
+#[derive(Debug, Clone)]
+pub struct QuatGaussianLag {
+    kernel: Vec<f64>,
+    r: usize,
+    /// (t, aligned components w,x,y,z, the sample as given) from index `base` on.
+    buf: std::collections::VecDeque<(f64, [f64; 4], Rot)>,
+    base: usize,
+    received: usize,
+    next_out: usize,
+    prev: Option<[f64; 4]>,
+}
+
+impl QuatGaussianLag {
+    pub fn new(sigma: f64) -> Self {
+        let kernel = gaussian_kernel(sigma);
+        let r = kernel.len() / 2;
+        QuatGaussianLag { kernel, r, buf: Default::default(), base: 0, received: 0, next_out: 0, prev: None }
+    }
+
+    /// The delay in samples between a sample going in and its smoothed value coming out.
+    pub fn lag_samples(&self) -> usize {
+        self.r
+    }
+
+    fn output(&self, i: usize, n: Option<usize>) -> (f64, Rot) {
+        let mut acc = [0.0; 4];
+        for (k, w) in self.kernel.iter().enumerate() {
+            let j = i as isize + k as isize - self.r as isize;
+            let j = match n {
+                Some(n) => reflect(j, n),
+                None if j < 0 => (-j - 1) as usize,
+                None => j as usize,
+            };
+            let c = &self.buf[j - self.base].1;
+            for m in 0..4 {
+                acc[m] += w * c[m];
+            }
+        }
+        let (t, _, raw) = self.buf[i - self.base];
+        let c = Quaternion::new(acc[0], acc[1], acc[2], acc[3]);
+        (t, if c.norm() < 1e-6 { raw } else { UnitQuaternion::from_quaternion(c) })
+    }
+
+    /// Feeds one sample; returns the smoothed sample `lag_samples()` back, once there is one.
+    pub fn push(&mut self, t: f64, q: &Rot) -> Option<(f64, Rot)> {
+        let mut c = [q.w, q.i, q.j, q.k];
+        if let Some(p) = self.prev {
+            if p.iter().zip(&c).map(|(a, b)| a * b).sum::<f64>() < 0.0 {
+                c = c.map(|v| -v);
+            }
+        }
+        self.prev = Some(c);
+        self.buf.push_back((t, c, *q));
+        self.received += 1;
+        if self.received < self.next_out + self.r + 1 {
+            return None;
+        }
+        let out = self.output(self.next_out, None);
+        self.next_out += 1;
+        // Keep what the next output reads: indices ≥ next_out − r (and the first r for reflection).
+        while self.base + self.r < self.next_out && self.base < self.received {
+            self.buf.pop_front();
+            self.base += 1;
+        }
+        Some(out)
+    }
+
+    /// Ends the stream: the remaining smoothed samples, the right edge reflected.
+    pub fn flush(&mut self) -> Vec<(f64, Rot)> {
+        let n = self.received;
+        let out = (self.next_out..n).map(|i| self.output(i, Some(n))).collect();
+        *self = QuatGaussianLag::new_like(self);
+        out
+    }
+
+    fn new_like(other: &Self) -> Self {
+        QuatGaussianLag {
+            kernel: other.kernel.clone(),
+            r: other.r,
+            buf: Default::default(),
+            base: 0,
+            received: 0,
+            next_out: 0,
+            prev: None,
+        }
+    }
 }
 
 /// The 1€ filter (Casiez et al.) on rotations, causal, one sample at a time.
@@ -439,6 +531,40 @@ mod tests {
         }
         let e = "gaussian:width=3".parse::<SmoothSpec>().unwrap_err().to_string();
         assert!(e.contains("width"), "{e}");
+    }
+
+    #[test]
+    fn fixed_lag_gaussian_equals_the_offline_one() {
+        let mut rng = crate::synth::Rng::new(5);
+        for n in [1usize, 2, 3, 5, 9, 10, 40, 500] {
+            for sigma in [0.0, 0.7, 1.0, 2.5] {
+                let q: Vec<Rot> = (0..n)
+                    .map(|k| {
+                        let r = Rot::from_euler_angles(0.3 * k as f64, 0.1 * rng.normal(), 0.2 * (k as f64).sin());
+                        // Random signs: the alignment must handle them.
+                        if rng.uniform() < 0.5 {
+                            Rot::new_unchecked(-*r.quaternion())
+                        } else {
+                            r
+                        }
+                    })
+                    .collect();
+                let offline = quat_gaussian(&q, sigma);
+                let mut f = QuatGaussianLag::new(sigma);
+                let mut live = Vec::new();
+                for (k, r) in q.iter().enumerate() {
+                    if let Some(o) = f.push(k as f64, r) {
+                        assert_eq!(o.0, (k - f.lag_samples()) as f64);
+                        live.push(o.1);
+                    }
+                }
+                live.extend(f.flush().into_iter().map(|o| o.1));
+                assert_eq!(live.len(), n);
+                for (a, b) in live.iter().zip(&offline) {
+                    assert!(a.angle_to(b) < 1e-12, "n={n} sigma={sigma}");
+                }
+            }
+        }
     }
 
     #[test]

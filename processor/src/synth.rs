@@ -148,8 +148,8 @@ impl Synth {
                 std::array::from_fn(|k| {
                     let amp = a[k] * config.amplitude;
                     Axis([
-                        (0.75 * amp, config.speed * rng.range(0.15, 0.6), rng.range(0.0, 6.283)),
-                        (0.25 * amp, config.speed * rng.range(0.6, 1.5), rng.range(0.0, 6.283)),
+                        (0.75 * amp, config.speed * rng.range(0.15, 0.6), rng.range(0.0, std::f64::consts::TAU)),
+                        (0.25 * amp, config.speed * rng.range(0.6, 1.5), rng.range(0.0, std::f64::consts::TAU)),
                     ])
                 })
             })

@@ -7,7 +7,10 @@ import time
 
 import bpy
 
-parent, blend, endpoint, rig, fixture = sys.argv[1:6]
+# bpy as a module: python SCRIPT ARGS; the blender binary: blender -b --python SCRIPT -- ARGS
+ARGS = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+
+parent, blend, endpoint, rig, fixture = ARGS[0:6]
 sys.path.insert(0, parent)
 sys.path.insert(0, os.path.dirname(__file__))
 import mocap_live  # noqa: E402

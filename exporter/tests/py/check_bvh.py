@@ -7,7 +7,10 @@ import sys
 
 import bpy
 
-path, expected = sys.argv[1:3]
+# bpy as a module: python SCRIPT ARGS; the blender binary: blender -b --python SCRIPT -- ARGS
+ARGS = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+
+path, expected = ARGS[0:3]
 bpy.ops.wm.read_factory_settings(use_empty=True)
 bpy.ops.import_anim.bvh(filepath=path)
 arm = [o for o in bpy.data.objects if o.type == "ARMATURE"][0]

@@ -11,12 +11,15 @@ import math
 import sys
 
 import bpy
+
+# bpy as a module: python SCRIPT ARGS; the blender binary: blender -b --python SCRIPT -- ARGS
+ARGS = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
 from mathutils import Euler
 
 sys.path.insert(0, __import__("os").path.dirname(__file__))
 import rigcheck  # noqa: E402
 
-blend, fixture, mapping = sys.argv[1:4]
+blend, fixture, mapping = ARGS[0:4]
 bpy.ops.wm.open_mainfile(filepath=blend)
 fx = rigcheck.load(fixture)
 doc = rigcheck.load(mapping)

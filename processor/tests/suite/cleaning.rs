@@ -110,7 +110,10 @@ fn bad_input_is_a_clear_error() {
     let e = clean_bytes(b"", "empty.csv", &CleanOptions::default()).unwrap_err().to_string();
     assert!(e.contains("empty.csv") && e.contains("no clean samples"), "{e}");
     let e = clean_bytes(b"junk\nnan,N0,1,2,3,4,5,6\n", "bad.csv", &CleanOptions::default()).unwrap_err().to_string();
-    assert!(e.contains("bad.csv") && e.contains("2 dropped"), "{e}");
+    assert!(
+        e.contains("bad.csv") && e.contains("2 dropped: 1 field_count, 1 bad_time; the first, line 1: \"junk\""),
+        "{e}"
+    );
     let back = "100,N0,1,0,0,0,0,0\n140,N0,1,0,0,0,0,0\n120,N0,1,0,0,0,0,0\n";
     let e = clean_bytes(back.as_bytes(), "back.csv", &CleanOptions::default()).unwrap_err();
     assert!(matches!(e, CleanError::Backwards { line: 3, .. }), "{e:?}");

@@ -1,0 +1,1 @@
+import zenoh  # noqa: F401  (probe: exits non-zero under --python-exit-code 1 if missing)

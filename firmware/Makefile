@@ -1,0 +1,115 @@
+# SOU firmware build with Debian's toolchain (gcc-avr, avr-libc, arduino-core-avr); no IDE.
+#
+#   make                      v1 line (default), build/sou.elf + build/sou.hex, prints avr-size
+#   make LINE=v2              v2 line
+#   make SOU_ID=N3            build-time default id (EEPROM, set with "ID N3", wins)
+#   make CAL_MS=20000         start-up calibration length in ms (default 10000; SIM=1: 1000)
+#   make SIM=1                simulation build (short calibration), for firmware/sim
+#   make BUILD=dir            output directory (default build, or build-sim-<line> with SIM=1)
+#   make host                 build/host/sou_host: the portable core compiled with g++
+#   make sim                  build/sim/sou_fitl: the simavr harness (libsimavr)
+#   make flash PORT=/dev/ttyUSB0 [BAUD=115200|57600]   avrdude upload to a Nano
+#
+LINE ?= v1
+SOU_ID ?= N0
+SIM ?= 0
+ifeq ($(SIM),1)
+CAL_MS ?= 1000
+BUILD ?= build-sim-$(LINE)
+else
+CAL_MS ?= 10000
+BUILD ?= build
+endif
+BETA ?= 0.1f
+I2C_HZ ?= 400000
+PORT ?= /dev/ttyUSB0
+BAUD ?= 115200
+
+ARDUINO ?= /usr/share/arduino/hardware/arduino/avr
+CORE := $(ARDUINO)/cores/arduino
+VARIANT := $(ARDUINO)/variants/eightanaloginputs
+WIRE := $(ARDUINO)/libraries/Wire/src
+
+ifeq ($(LINE),v2)
+LINE_DEF := -DSOU_LINE_V2=1
+else ifeq ($(LINE),v1)
+LINE_DEF := -DSOU_LINE_V2=0
+else
+$(error LINE must be v1 or v2)
+endif
+
+MCU := atmega328p
+CC := avr-gcc
+CXX := avr-g++
+DEFS := -mmcu=$(MCU) -DF_CPU=16000000L -DARDUINO=10807 -DARDUINO_AVR_NANO -DARDUINO_ARCH_AVR \
+        -DDECIMAL_DIG=__DECIMAL_DIG__
+INCS := -I$(CORE) -I$(VARIANT) -I$(WIRE) -Isou
+OPT := -Os -ffunction-sections -fdata-sections -flto -mcall-prologues
+CFLAGS := $(DEFS) $(INCS) $(OPT) -std=gnu11 -w
+CXXFLAGS := $(DEFS) $(INCS) $(OPT) -std=gnu++11 -fno-exceptions -fno-threadsafe-statics \
+            -fpermissive -w
+APPFLAGS := $(LINE_DEF) -DSOU_ID_DEFAULT='"$(SOU_ID)"' -DCAL_MS=$(CAL_MS)UL -DSOU_BETA=$(BETA) \
+            -DI2C_HZ=$(I2C_HZ)UL -Wall -Wextra -Wno-unused-parameter
+
+CORE_C := $(wildcard $(CORE)/*.c) $(WIRE)/utility/twi.c
+CORE_CXX := $(wildcard $(CORE)/*.cpp) $(WIRE)/Wire.cpp
+CORE_S := $(wildcard $(CORE)/*.S)
+CORE_OBJ := $(patsubst %,$(BUILD)/core/%.o,$(notdir $(CORE_C) $(CORE_CXX) $(CORE_S)))
+APP_OBJ := $(BUILD)/sou.ino.o $(BUILD)/madgwick.cpp.o $(BUILD)/souline.cpp.o
+
+vpath %.c $(CORE) $(WIRE)/utility
+vpath %.cpp $(CORE) $(WIRE)
+vpath %.S $(CORE)
+
+.PHONY: all size host sim flash clean
+all: $(BUILD)/sou.hex size
+
+# Rebuild when the configuration changes.
+$(BUILD)/config.txt: FORCE
+	@mkdir -p $(BUILD)
+	@echo '$(APPFLAGS)' | cmp -s - $@ || echo '$(APPFLAGS)' > $@
+FORCE:
+
+$(BUILD)/core/%.c.o: %.c
+	@mkdir -p $(dir $@)
+	$(CC) $(CFLAGS) -c $< -o $@
+$(BUILD)/core/%.cpp.o: %.cpp
+	@mkdir -p $(dir $@)
+	$(CXX) $(CXXFLAGS) -c $< -o $@
+$(BUILD)/core/%.S.o: %.S
+	@mkdir -p $(dir $@)
+	$(CC) $(DEFS) $(INCS) -x assembler-with-cpp -c $< -o $@
+
+$(BUILD)/sou.ino.o: sou/sou.ino sou/madgwick.h sou/souline.h sou/mag_cal.h $(BUILD)/config.txt
+	$(CXX) $(CXXFLAGS) $(APPFLAGS) -x c++ -include Arduino.h -c $< -o $@
+$(BUILD)/%.cpp.o: sou/%.cpp sou/%.h $(BUILD)/config.txt
+	$(CXX) $(CXXFLAGS) $(APPFLAGS) -c $< -o $@
+
+$(BUILD)/sou.elf: $(APP_OBJ) $(CORE_OBJ)
+	$(CC) -mmcu=$(MCU) -Os -flto -mcall-prologues -fuse-linker-plugin -Wl,--gc-sections -o $@ $^ -lm
+
+$(BUILD)/sou.hex: $(BUILD)/sou.elf
+	avr-objcopy -O ihex -R .eeprom $< $@
+
+size: $(BUILD)/sou.elf
+	avr-size -C --mcu=$(MCU) $<
+
+# Host build of the portable core (madgwick.cpp, souline.cpp) for the tests.
+HOSTCXX ?= g++
+host: build/host/sou_host
+build/host/sou_host: host/sou_host.cpp sou/madgwick.cpp sou/souline.cpp sou/madgwick.h sou/souline.h
+	@mkdir -p $(dir $@)
+	$(HOSTCXX) -O2 -Wall -Wextra -ffp-contract=off -o $@ host/sou_host.cpp sou/madgwick.cpp sou/souline.cpp
+
+# Firmware-in-the-loop harness.
+sim: build/sim/sou_fitl
+build/sim/sou_fitl: sim/sou_fitl.c
+	@mkdir -p $(dir $@)
+	cc -O2 -Wall -Wextra -std=gnu11 $(shell pkg-config --cflags simavr 2>/dev/null || echo -I/usr/include/simavr) \
+	   -o $@ $< $(shell pkg-config --libs simavr 2>/dev/null || echo -lsimavr) -lelf -lutil -lm -lpthread
+
+flash: $(BUILD)/sou.hex
+	avrdude -p $(MCU) -c arduino -P $(PORT) -b $(BAUD) -D -U flash:w:$<:i
+
+clean:
+	rm -rf build build-sim-v1 build-sim-v2

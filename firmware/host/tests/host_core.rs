@@ -1,0 +1,306 @@
+//! The firmware's portable core (../sou/madgwick.cpp, ../sou/souline.cpp), compiled on the host
+//! with g++, against the Rust reference on shared vectors: mocap-fusion's Mode::Paper in f32
+//! (quaternions ≤ 1e-5 apart — in practice bit-identical), ArduinoAngles, from_acc_mag/from_acc,
+//! and mocap-wire's format_v1/format_v2 (identical lines). Skips with a message if g++ is missing.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+
+use mocap_fusion::{from_acc, from_acc_mag, ArduinoAngles, ImuSynth, Madgwick, Mode, Quat, Skip, SynthConfig, UpdateKind};
+use mocap_wire::line::{format_v1, format_v2, parse_line};
+use sou_firmware_tests::{firmware_dir, have};
+
+fn host_binary() -> Option<PathBuf> {
+    if !have("g++") {
+        eprintln!("SKIP: g++ not found; the firmware's host tests need it");
+        return None;
+    }
+    let fw = firmware_dir();
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sou_host");
+    let st = Command::new("g++")
+        .args(["-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-o"])
+        .arg(&out)
+        .arg(fw.join("host/sou_host.cpp"))
+        .arg(fw.join("sou/madgwick.cpp"))
+        .arg(fw.join("sou/souline.cpp"))
+        .status()
+        .expect("g++");
+    assert!(st.success(), "g++ failed to build the host core");
+    Some(out)
+}
+
+/// Runs the host binary on `cmds` (one per line) and returns its answers.
+fn run(bin: &PathBuf, cmds: &str) -> Vec<String> {
+    let dir = tempfile::tempdir().unwrap();
+    let inp = dir.path().join("in.txt");
+    std::fs::write(&inp, cmds).unwrap();
+    let out = Command::new(bin)
+        .stdin(std::fs::File::open(&inp).unwrap())
+        .stdout(Stdio::piped())
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let v: Vec<String> = String::from_utf8(out.stdout).unwrap().lines().map(str::to_string).collect();
+    assert_eq!(v.len(), cmds.lines().count(), "one answer per command");
+    v
+}
+
+fn h(v: f32) -> String {
+    format!("{:08x}", v.to_bits())
+}
+fn unh(s: &str) -> f32 {
+    f32::from_bits(u32::from_str_radix(s, 16).unwrap())
+}
+fn kind_code(k: UpdateKind) -> i32 {
+    match k {
+        UpdateKind::Marg => 0,
+        UpdateKind::Imu => 1,
+        UpdateKind::GyroOnly => 2,
+        UpdateKind::Skipped(Skip::BadDt) => 3,
+        UpdateKind::Skipped(Skip::BadGyro) => 4,
+        UpdateKind::Skipped(Skip::NonFinite) => 5,
+    }
+}
+fn parse_q(ans: &str) -> (i32, Quat<f32>) {
+    let f: Vec<&str> = ans.split(' ').collect();
+    assert_eq!(f.len(), 5, "{ans}");
+    (f[0].parse().unwrap(), Quat::new(unh(f[1]), unh(f[2]), unh(f[3]), unh(f[4])))
+}
+fn qdiff(a: Quat<f32>, b: Quat<f32>) -> f32 {
+    [(a.w - b.w), (a.x - b.x), (a.y - b.y), (a.z - b.z)].iter().fold(0.0f32, |m, d| m.max(d.abs()))
+}
+
+struct Lcg(u64);
+impl Lcg {
+    fn u(&mut self) -> f64 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn r(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.u()
+    }
+}
+
+type Step = ([f32; 3], [f32; 3], Option<[f32; 3]>, f32);
+
+/// A moving sensor sampled by the synthetic MPU-9250 (noise, bias, drift), at the firmware's
+/// jittery loop period, with bad samples mixed in.
+fn trajectory(seed: u64, n: usize) -> Vec<Step> {
+    let mut synth = ImuSynth::new(SynthConfig::mpu9250(), seed);
+    let mut r = Lcg(seed ^ 0x5eed);
+    let mut q = Quat::<f64>::from_euler_zyx(0.3, -0.2, 1.0);
+    let mut t = 0.0f64;
+    let mut out = Vec::new();
+    for i in 0..n {
+        let dt = r.r(0.010, 0.017);
+        t += dt;
+        let w = [1.5 * (0.7 * t).sin(), 1.0 * (1.3 * t).cos(), 2.0 * (0.4 * t).sin()];
+        let n_ = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+        let q_new = (q * Quat::from_axis_angle(w, n_ * dt)).normalized().unwrap();
+        let s = synth.sample(q, q_new, dt);
+        q = q_new;
+        let f3 = |v: [f64; 3]| [v[0] as f32, v[1] as f32, v[2] as f32];
+        let (mut g, mut a, mut m, mut d) = (f3(s.gyr), f3(s.acc), Some(f3(s.mag)), dt as f32);
+        match i % 97 {
+            11 => a = [0.0; 3],
+            23 => a = [f32::NAN, 1.0, 2.0],
+            31 => m = Some([0.0; 3]),
+            37 => m = Some([f32::INFINITY, 0.0, 1.0]),
+            41 => g = [f32::NAN, 0.0, 0.0],
+            43 => d = 0.0,
+            47 => d = -0.01,
+            53 => d = 5.0,
+            59 => m = None,
+            61 => a = [156.9, -156.9, 156.9], // saturated ±16 g in m/s²
+            67 => g = [34.9, 34.9, -34.9],    // saturated ±2000 dps
+            71 => g = [0.0; 3],
+            _ => {}
+        }
+        out.push((g, a, m, d));
+    }
+    out
+}
+
+#[test]
+fn madgwick_matches_the_rust_core() {
+    let Some(bin) = host_binary() else { return };
+    let beta = 0.1f32;
+    let mut worst = 0.0f32;
+    let (mut steps, mut identical) = (0usize, 0usize);
+    for seed in [1u64, 2, 3] {
+        let traj = trajectory(seed, 1500);
+        let (_, a0, m0, _) = traj[0];
+        let q0 = from_acc_mag(a0, m0.unwrap()).unwrap();
+        let mut cmds = format!("F {}\nA {} {} {} {} {} {}\nS {} {} {} {}\n", h(beta), h(a0[0]), h(a0[1]), h(a0[2]),
+            h(m0.unwrap()[0]), h(m0.unwrap()[1]), h(m0.unwrap()[2]), h(q0.w), h(q0.x), h(q0.y), h(q0.z));
+        let mut rust = Madgwick::<f32>::with_quaternion(beta, Mode::Paper, q0);
+        let mut expect = Vec::new();
+        for (g, a, m, dt) in &traj {
+            let k = rust.update(*g, *a, *m, *dt);
+            expect.push((kind_code(k), rust.quaternion()));
+            match m {
+                Some(m) => writeln!(cmds, "M {} {} {} {} {} {} {} {} {} {}", h(g[0]), h(g[1]), h(g[2]), h(a[0]), h(a[1]), h(a[2]), h(m[0]), h(m[1]), h(m[2]), h(*dt)),
+                None => writeln!(cmds, "I {} {} {} {} {} {} {}", h(g[0]), h(g[1]), h(g[2]), h(a[0]), h(a[1]), h(a[2]), h(*dt)),
+            }
+            .unwrap();
+        }
+        let ans = run(&bin, &cmds);
+        let (ok, qa) = parse_q(&ans[1]);
+        assert_eq!(ok, 1);
+        assert!(qdiff(qa, q0) <= 1e-6, "from_acc_mag: host {qa:?} rust {q0:?}");
+        assert!(ans[2] == "ok 1");
+        for (i, (a, (kind, q))) in ans[3..].iter().zip(&expect).enumerate() {
+            let (hk, hq) = parse_q(a);
+            assert_eq!(hk, *kind, "seed {seed} step {i}: update kind");
+            assert!(hq.is_finite(), "seed {seed} step {i}: NaN");
+            let d = qdiff(hq, *q);
+            worst = worst.max(d);
+            assert!(d <= 1e-5, "seed {seed} step {i}: host {hq:?} rust {q:?}");
+            steps += 1;
+            identical += (hq == *q) as usize;
+        }
+    }
+    println!("Madgwick paper mode f32: {steps} updates, max |Δq| = {worst:e}, {identical} bit-identical");
+}
+
+#[test]
+fn initial_orientation_and_angles_match() {
+    let Some(bin) = host_binary() else { return };
+    let mut r = Lcg(99);
+    let mut cmds = String::new();
+    let mut expect: Vec<(Option<Quat<f32>>, Option<Quat<f32>>, Quat<f32>)> = Vec::new();
+    for i in 0..400 {
+        let q = Quat::<f64>::from_euler_zyx(r.r(-3.1, 3.1), r.r(-1.55, 1.55), r.r(-3.1, 3.1));
+        let acc = q.rotate_inverse([0.0, 0.0, 9.81]);
+        let mag = q.rotate_inverse([22.0, 0.0, -41.0]);
+        let mut a = [acc[0] as f32, acc[1] as f32, acc[2] as f32];
+        let m = [mag[0] as f32, mag[1] as f32, mag[2] as f32];
+        if i == 5 {
+            a = [0.0, 0.0, 0.0];
+        }
+        if i == 6 {
+            a = [0.0, 9.81, 0.0]; // x axis horizontal, along the field's plane: fine
+        }
+        if i == 7 {
+            a = [9.81, 0.0, 0.0]; // x axis vertical: from_acc's fallback
+        }
+        let qf: Quat<f32> = q.cast();
+        writeln!(cmds, "A {} {} {} {} {} {}", h(a[0]), h(a[1]), h(a[2]), h(m[0]), h(m[1]), h(m[2])).unwrap();
+        writeln!(cmds, "G {} {} {}", h(a[0]), h(a[1]), h(a[2])).unwrap();
+        writeln!(cmds, "E {} {} {} {}", h(qf.w), h(qf.x), h(qf.y), h(qf.z)).unwrap();
+        expect.push((from_acc_mag(a, m), from_acc(a), qf));
+    }
+    let ans = run(&bin, &cmds);
+    for (i, (am, g, qf)) in expect.iter().enumerate() {
+        for (k, want) in [(0, am), (1, g)] {
+            let (ok, hq) = parse_q(&ans[3 * i + k]);
+            match want {
+                Some(w) => {
+                    assert_eq!(ok, 1, "case {i}/{k}");
+                    assert!(qdiff(hq, *w) <= 1e-6, "case {i}/{k}: host {hq:?} rust {w:?}");
+                }
+                None => assert_eq!(ok, 0, "case {i}/{k}"),
+            }
+        }
+        let f: Vec<f32> = ans[3 * i + 2].split(' ').map(unh).collect();
+        let a = ArduinoAngles::from_quat(*qf);
+        for (x, y) in f.iter().zip([a.roll, a.pitch, a.yaw]) {
+            assert!((x - y).abs() <= 1e-4, "case {i}: host {f:?} rust {a:?}");
+        }
+    }
+}
+
+#[test]
+fn lines_are_identical_to_mocap_wire() {
+    let Some(bin) = host_binary() else { return };
+    let mut r = Lcg(2024);
+    let mut cmds = String::new();
+    let mut expect = Vec::new();
+    // Edge values: exact ties (round half to even), negative zero, values that round to ±0, ends.
+    let edges: [f32; 14] = [0.125, 0.375, -0.125, 2.675, -0.0, -0.001, -0.004999, 359.995, 360.0, 0.0, -180.0, 180.0, 90.0, -90.0];
+    for i in 0..600 {
+        let mut e = [r.r(0.0, 360.0) as f32, r.r(-90.0, 90.0) as f32, r.r(-180.0, 180.0) as f32,
+                     r.r(0.0, 360.0) as f32, r.r(-90.0, 90.0) as f32, r.r(-180.0, 180.0) as f32];
+        if i < edges.len() {
+            e[(i % 3) + 3] = edges[i].clamp(-90.0, 90.0);
+            e[2] = edges[i].clamp(-180.0, 180.0);
+            e[0] = edges[i].abs();
+        }
+        let sou = ["N0", "N5", "Z9", "abc123DEF4567890"][i % 4];
+        writeln!(cmds, "V1 {sou} {}", e.iter().map(|v| h(*v)).collect::<Vec<_>>().join(" ")).unwrap();
+        let d = |k: usize| e[k] as f64;
+        expect.push(format_v1(sou, [d(0), d(1), d(2)], [d(3), d(4), d(5)]));
+    }
+    let smalls: [f32; 8] = [4.9e-6, -4.9e-6, 5.1e-6, -5.1e-6, -0.0, 0.000015, -0.000025, 1.0];
+    for i in 0..600 {
+        let mut q = [[0f32; 4]; 2];
+        for qk in q.iter_mut() {
+            let v = Quat::<f64>::new(r.r(-1.0, 1.0), r.r(-1.0, 1.0), r.r(-1.0, 1.0), r.r(-1.0, 1.0)).normalized().unwrap();
+            *qk = [v.w as f32, v.x as f32, v.y as f32, v.z as f32];
+        }
+        if i < 8 {
+            q[0][1] = smalls[i];
+            q[1][3] = -smalls[7 - i];
+        }
+        let present = [i % 5 != 3, i % 7 != 4];
+        let seq = [0u32, u32::MAX, 41][i % 3].wrapping_add((r.u() * 1e9) as u32 * (i > 3) as u32);
+        let t = if i == 1 { u32::MAX } else { (r.u() * 4.2e9) as u32 };
+        let mf = (r.u() * 16.0) as u8 & 0x0f;
+        let sou = ["N3", "N0", "X12345678901234Y"][i % 3];
+        writeln!(cmds, "V2 {sou} {seq} {t} {mf:02x} {} {} {} {}", present[0] as u8, present[1] as u8,
+            q[0].iter().map(|v| h(*v)).collect::<Vec<_>>().join(" "), q[1].iter().map(|v| h(*v)).collect::<Vec<_>>().join(" ")).unwrap();
+        let qd = |k: usize| present[k].then(|| [q[k][0] as f64, q[k][1] as f64, q[k][2] as f64, q[k][3] as f64]);
+        expect.push(format_v2(sou, seq, t, mf, [qd(0), qd(1)]));
+    }
+    let ans = run(&bin, &cmds);
+    for (i, (a, e)) in ans.iter().zip(&expect).enumerate() {
+        assert_eq!(a, e, "line {i}");
+        assert!(a.len() <= 128);
+        // Everything the firmware prints parses (v1 edge cases are in range by construction).
+        parse_line(a.as_bytes()).unwrap_or_else(|e| panic!("line {i} {a}: {e}"));
+    }
+    println!("{} lines identical", ans.len());
+}
+
+#[test]
+fn generated_mag_cal_header_compiles() {
+    if !have("g++") {
+        eprintln!("SKIP: g++ not found");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let pts: Vec<[f64; 3]> = (0..500)
+        .map(|i| {
+            let t = i as f64 * 0.1;
+            let (la, lo) = (1.4 * (2.0 * t).sin(), t);
+            [40.0 * la.cos() * lo.cos() + 5.0, 55.0 * la.cos() * lo.sin() - 3.0, 47.0 * la.sin() + 1.0]
+        })
+        .collect();
+    let cal = mocap_magcal::fit(&pts).unwrap();
+    for (name, header) in [
+        ("generated", cal.to_c_header()),
+        ("committed", std::fs::read_to_string(firmware_dir().join("sou/mag_cal.h")).unwrap()),
+    ] {
+        std::fs::write(dir.path().join("mag_cal.h"), &header).unwrap();
+        let src = dir.path().join("t.cpp");
+        std::fs::write(
+            &src,
+            "#include <stdio.h>\n#include \"mag_cal.h\"\nstatic const float o[2][3] = {MAG_CAL_0_OFFSET, MAG_CAL_1_OFFSET};\n\
+             static const float s[2][3][3] = {MAG_CAL_0_SOFT, MAG_CAL_1_SOFT};\n\
+             int main() { printf(\"%.6g %.6g %.6g %.6g\\n\", o[0][0], o[1][2], s[0][0][0], s[1][2][1]); return 0; }\n",
+        )
+        .unwrap();
+        let exe = dir.path().join("t");
+        let st = Command::new("g++").arg("-Wall").arg("-Werror").arg("-o").arg(&exe).arg(&src).status().unwrap();
+        assert!(st.success(), "{name} header does not compile:\n{header}");
+        let out = String::from_utf8(Command::new(&exe).output().unwrap().stdout).unwrap();
+        let v: Vec<f64> = out.split_whitespace().map(|x| x.parse().unwrap()).collect();
+        if name == "generated" {
+            assert!((v[0] - cal.offset[0]).abs() < 1e-4 && (v[1] - cal.offset[2]).abs() < 1e-4, "{out}");
+            assert!((v[2] - cal.soft[0][0]).abs() < 1e-5 && (v[3] - cal.soft[2][1]).abs() < 1e-5, "{out}");
+        } else {
+            assert_eq!(v, vec![0.0, 0.0, 1.0, 0.0]);
+        }
+    }
+}

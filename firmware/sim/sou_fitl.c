@@ -1,0 +1,408 @@
+/*
+ * sou_fitl: firmware in the loop. Runs the real SOU .elf in simavr (libsimavr, ATmega328P at
+ * 16 MHz) with two virtual MPU-9250 + AK8963 on the TWI bus that answer register reads from a
+ * scripted motion, and bridges the UART to a pseudo-terminal.
+ *
+ *   sou_fitl --elf build-sim-v2/sou.elf [--link /tmp/ttySOU0] [options]
+ *
+ * Motion (both sensors, each with its own start pose; sensor -> earth NWU, ZYX Euler angles in
+ * degrees as the Arduino library reports them before its +180 deg on yaw):
+ *   t < hold                   constant pose
+ *   hold <= t < hold + turn    rotation about earth z (yaw) at --rate deg/s
+ *   t >= hold + turn           constant again
+ * Register scaling matches the firmware's configuration (gyro +-1000 dps = 32.8 LSB/dps, accel
+ * +-4 g = 8192 LSB/g, AK8963 16-bit 0.15 uT/LSB with its ASA adjustment), with deterministic
+ * noise and a per-sensor gyro bias (which the firmware's start-up calibration has to remove).
+ *
+ * Options: --pose0 r,p,y  --pose1 r,p,y  --hold S (4)  --turn S (6)  --rate DPS (30)
+ *          --missing K (sensor K does not answer; repeatable)  --no-mag K (its AK8963 is absent)
+ *          --speed X (1 = real time, 0 = as fast as possible; default 1)
+ *          --duration S (simulated seconds, 0 = until killed)  --quiet
+ * stderr: the pty path, then once per simulated second a line
+ *   "fitl t=<s> lines=<n> lines_1s=<n> fuse_n=<n> fuse_cyc=<mean> fuse_min=<> fuse_max=<> fmt_cyc=<mean>"
+ * where fuse_* are the cycles PB5 (D13) is high = one Madgwick update, fmt_* PB4 (D12) = angle
+ * conversion + line formatting. SIGTERM/SIGINT print a final line and exit 0.
+ */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <fcntl.h>
+#include <math.h>
+#include <signal.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <sim_avr.h>
+#include <sim_elf.h>
+#include <sim_io.h>
+#include <sim_irq.h>
+#include <avr_ioport.h>
+#include <avr_twi.h>
+#include <avr_uart.h>
+
+#define F_CPU 16000000.0
+#define PI 3.14159265358979323846
+
+typedef struct { double w, x, y, z; } quat;
+
+static quat qmul(quat a, quat b) {
+  quat r = {a.w * b.w - a.x * b.x - a.y * b.y - a.z * b.z, a.w * b.x + a.x * b.w + a.y * b.z - a.z * b.y,
+            a.w * b.y - a.x * b.z + a.y * b.w + a.z * b.x, a.w * b.z + a.x * b.y - a.y * b.x + a.z * b.w};
+  return r;
+}
+static quat qconj(quat a) { quat r = {a.w, -a.x, -a.y, -a.z}; return r; }
+/* earth -> sensor: q* v q */
+static void to_sensor(quat q, const double v[3], double out[3]) {
+  quat p = {0, v[0], v[1], v[2]};
+  quat r = qmul(qmul(qconj(q), p), q);
+  out[0] = r.x; out[1] = r.y; out[2] = r.z;
+}
+/* R = Rz(yaw) Ry(pitch) Rx(roll), radians */
+static quat from_euler_zyx(double roll, double pitch, double yaw) {
+  double sr = sin(roll / 2), cr = cos(roll / 2), sp = sin(pitch / 2), cp = cos(pitch / 2);
+  double sy = sin(yaw / 2), cy = cos(yaw / 2);
+  quat q = {cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy};
+  return q;
+}
+
+/* ---------------------------------------------------------------------------------------------- */
+/* Deterministic noise */
+static uint64_t rng = 0x9E3779B97F4A7C15ULL;
+static double urand(void) {
+  rng = rng * 6364136223846793005ULL + 1442695040888963407ULL;
+  return ((rng >> 11) + 0.5) / 9007199254740992.0;
+}
+static double gauss(void) { return sqrt(-2 * log(urand())) * cos(2 * PI * urand()); }
+
+/* ---------------------------------------------------------------------------------------------- */
+/* Scripted motion */
+static double pose[2][3] = {{20, -10, 30}, {-15, 25, -60}}; /* roll, pitch, yaw (deg) */
+static double hold_s = 4, turn_s = 6, rate_dps = 30;
+static const double gyro_bias_lsb[2][3] = {{15, -9, 6}, {-11, 7, -13}};
+static const double mag_earth[3] = {25.0, 0.0, -43.30127}; /* uT, NWU: 50 uT, 60 deg inclination */
+static const uint8_t asa[2][3] = {{0xB0, 0x80, 0x70}, {0x80, 0x80, 0x80}};
+
+static void truth(int k, double t, quat *q, double *rate_rad) {
+  double dt = t - hold_s;
+  if (dt < 0) dt = 0;
+  if (dt > turn_s) dt = turn_s;
+  double psi = rate_dps * dt * PI / 180;
+  quat qz = {cos(psi / 2), 0, 0, sin(psi / 2)};
+  quat q0 = from_euler_zyx(pose[k][0] * PI / 180, pose[k][1] * PI / 180, pose[k][2] * PI / 180);
+  *q = qmul(qz, q0);
+  *rate_rad = (t >= hold_s && t < hold_s + turn_s) ? rate_dps * PI / 180 : 0;
+}
+
+static int16_t sat16(double v) {
+  if (v > 32767) return 32767;
+  if (v < -32768) return -32768;
+  return (int16_t)lrint(v);
+}
+
+/* ---------------------------------------------------------------------------------------------- */
+/* Virtual devices */
+typedef struct {
+  int present, mag_present;
+  uint8_t regs[128];
+  uint8_t ak[0x20];
+  long ak_last_sample; /* index of the last 100 Hz sample read out */
+} mpu_t;
+
+static mpu_t mpu[2];
+static avr_t *avr;
+static avr_irq_t *twi_in;
+static int sel = -1;      /* selected device: 0/1 = MPU k, 2/3 = AK8963 of MPU k-2 */
+static int reg_phase = 0; /* next written byte is the register pointer */
+static uint8_t *ptr_of(int d) { static uint8_t p[4]; return &p[d]; }
+static unsigned long bus_conflicts = 0;
+
+static double sim_t(void) { return avr->cycle / F_CPU; }
+
+static void mpu_reset(int k) {
+  memset(mpu[k].regs, 0, sizeof mpu[k].regs);
+  mpu[k].regs[0x6B] = 0x01;
+  mpu[k].regs[0x75] = 0x71;
+}
+
+static void mpu_snapshot(int k) {
+  double t = sim_t(), rate;
+  quat q;
+  truth(k, t, &q, &rate);
+  const double up[3] = {0, 0, 1}, w_e[3] = {0, 0, rate};
+  double a[3], g[3];
+  to_sensor(q, up, a);
+  to_sensor(q, w_e, g);
+  uint8_t *r = mpu[k].regs;
+  int16_t v[7];
+  for (int i = 0; i < 3; i++) {
+    v[i] = sat16(a[i] * 8192.0 + 15.0 * gauss());
+    v[4 + i] = sat16(g[i] * 180 / PI * 32.8 + gyro_bias_lsb[k][i] + 2.0 * gauss());
+  }
+  v[3] = 3000;
+  for (int i = 0; i < 7; i++) {
+    r[0x3B + 2 * i] = (uint8_t)((uint16_t)v[i] >> 8);
+    r[0x3C + 2 * i] = (uint8_t)v[i];
+  }
+}
+
+static void ak_snapshot(int k) {
+  mpu_t *m = &mpu[k];
+  uint8_t mode = m->ak[0x0A] & 0x0F;
+  long idx = (long)floor(sim_t() * 100.0);
+  if (mode != 0x06 && mode != 0x02) { m->ak[0x02] = 0; return; }
+  if (idx <= m->ak_last_sample) { m->ak[0x02] = 0; return; } /* no new sample: DRDY clear */
+  m->ak_last_sample = idx;
+  double rate;
+  quat q;
+  truth(k, idx / 100.0, &q, &rate);
+  double s[3];
+  to_sensor(q, mag_earth, s);
+  /* sensor (accel) frame -> AK8963 axes: HX = y, HY = x, HZ = -z */
+  double h[3] = {s[1], s[0], -s[2]};
+  for (int i = 0; i < 3; i++) {
+    double adj = (asa[k][i] - 128) / 256.0 + 1.0;
+    int16_t v = sat16(h[i] / 0.15 / adj + 1.5 * gauss());
+    m->ak[0x03 + 2 * i] = (uint8_t)v;
+    m->ak[0x04 + 2 * i] = (uint8_t)((uint16_t)v >> 8);
+  }
+  m->ak[0x02] = 0x01;
+  m->ak[0x09] = 0x10;
+}
+
+static int ak_visible(int k) {
+  return mpu[k].present && mpu[k].mag_present && (mpu[k].regs[0x37] & 0x02) && !(mpu[k].regs[0x6A] & 0x20);
+}
+
+static int device_for(uint8_t addr7) {
+  if (addr7 == 0x68 && mpu[0].present) return 0;
+  if (addr7 == 0x69 && mpu[1].present) return 1;
+  if (addr7 == 0x0C) {
+    int a = ak_visible(0), b = ak_visible(1);
+    if (a && b) bus_conflicts++;
+    if (a) return 2;
+    if (b) return 3;
+  }
+  return -1;
+}
+
+static uint8_t dev_read(int d) {
+  uint8_t *p = ptr_of(d);
+  uint8_t v;
+  if (d < 2) {
+    v = mpu[d].regs[*p & 0x7F];
+  } else {
+    mpu_t *m = &mpu[d - 2];
+    uint8_t r = *p & 0x1F;
+    if (r >= 0x10 && r <= 0x12) v = ((m->ak[0x0A] & 0x0F) == 0x0F) ? asa[d - 2][r - 0x10] : 0;
+    else v = m->ak[r];
+  }
+  (*p)++;
+  return v;
+}
+
+static void dev_write(int d, uint8_t v) {
+  uint8_t *p = ptr_of(d);
+  if (d < 2) {
+    uint8_t r = *p & 0x7F;
+    if (r == 0x6B && (v & 0x80)) mpu_reset(d);
+    else if (r != 0x75) mpu[d].regs[r] = v;
+  } else {
+    uint8_t r = *p & 0x1F;
+    if (r == 0x0A || r == 0x0B) mpu[d - 2].ak[r] = v;
+  }
+  (*p)++;
+}
+
+static void twi_hook(struct avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq; (void)param;
+  avr_twi_msg_irq_t v;
+  v.u.v = value;
+  if (v.u.twi.msg & TWI_COND_STOP) sel = -1;
+  if (v.u.twi.msg & TWI_COND_START) {
+    sel = device_for(v.u.twi.addr >> 1);
+    if (sel >= 0) {
+      reg_phase = !(v.u.twi.addr & 1);
+      if (v.u.twi.addr & 1) { /* a read starts: latch a consistent sample */
+        if (sel < 2 && *ptr_of(sel) >= 0x3B && *ptr_of(sel) <= 0x48) mpu_snapshot(sel);
+        if (sel >= 2 && *ptr_of(sel) == 0x02) ak_snapshot(sel - 2);
+      }
+      avr_raise_irq(twi_in, avr_twi_irq_msg(TWI_COND_ACK, v.u.twi.addr, 1));
+    }
+  }
+  if (sel >= 0) {
+    if (v.u.twi.msg & TWI_COND_WRITE) {
+      avr_raise_irq(twi_in, avr_twi_irq_msg(TWI_COND_ACK, v.u.twi.addr, 1));
+      if (reg_phase) { *ptr_of(sel) = v.u.twi.data; reg_phase = 0; }
+      else dev_write(sel, v.u.twi.data);
+    }
+    if (v.u.twi.msg & TWI_COND_READ) {
+      avr_raise_irq(twi_in, avr_twi_irq_msg(TWI_COND_READ, v.u.twi.addr, dev_read(sel)));
+    }
+  }
+}
+
+/* ---------------------------------------------------------------------------------------------- */
+/* UART <-> pty */
+static int pty_master = -1;
+static avr_irq_t *uart_in;
+static int uart_xon = 1;
+static unsigned long lines = 0, lines_at_last = 0, bytes_dropped = 0;
+
+static void uart_out_hook(struct avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq; (void)param;
+  uint8_t c = (uint8_t)value;
+  if (c == '\n') lines++;
+  if (write(pty_master, &c, 1) != 1) bytes_dropped++; /* nobody reading and the buffer is full */
+}
+static void uart_xon_hook(struct avr_irq_t *irq, uint32_t value, void *param) { (void)irq; (void)value; (void)param; uart_xon = 1; }
+static void uart_xoff_hook(struct avr_irq_t *irq, uint32_t value, void *param) { (void)irq; (void)value; (void)param; uart_xon = 0; }
+
+/* ---------------------------------------------------------------------------------------------- */
+/* Timing probes */
+typedef struct { uint64_t start, sum, n, min, max; } probe_t;
+static probe_t probes[2]; /* 0: PB5 fuse, 1: PB4 format */
+static void probe_hook(struct avr_irq_t *irq, uint32_t value, void *param) {
+  (void)irq;
+  probe_t *p = &probes[(intptr_t)param];
+  if (value) p->start = avr->cycle;
+  else if (p->start) {
+    uint64_t c = avr->cycle - p->start;
+    p->sum += c; p->n++;
+    if (!p->min || c < p->min) p->min = c;
+    if (c > p->max) p->max = c;
+    p->start = 0;
+  }
+}
+
+static volatile sig_atomic_t stop = 0;
+static void on_signal(int s) { (void)s; stop = 1; }
+
+static void stats(FILE *f) {
+  double t = sim_t();
+  fprintf(f, "fitl t=%.3f lines=%lu lines_1s=%lu fuse_n=%llu fuse_cyc=%.0f fuse_min=%llu fuse_max=%llu fmt_cyc=%.0f dropped=%lu conflicts=%lu\n",
+          t, lines, lines - lines_at_last, (unsigned long long)probes[0].n,
+          probes[0].n ? (double)probes[0].sum / probes[0].n : 0.0, (unsigned long long)probes[0].min,
+          (unsigned long long)probes[0].max, probes[1].n ? (double)probes[1].sum / probes[1].n : 0.0,
+          bytes_dropped, bus_conflicts);
+  fflush(f);
+  lines_at_last = lines;
+}
+
+static int parse3(const char *s, double out[3]) { return sscanf(s, "%lf,%lf,%lf", &out[0], &out[1], &out[2]) == 3; }
+
+static double now_s(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec + ts.tv_nsec * 1e-9;
+}
+
+int main(int argc, char **argv) {
+  const char *elf = NULL, *link = NULL;
+  double speed = 1, duration = 0;
+  int quiet = 0;
+  mpu[0].present = mpu[1].present = 1;
+  mpu[0].mag_present = mpu[1].mag_present = 1;
+  for (int i = 1; i < argc; i++) {
+    const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
+    if (!strcmp(a, "--quiet")) { quiet = 1; continue; }
+    if (!v) { fprintf(stderr, "sou_fitl: %s needs a value\n", a); return 2; }
+    i++;
+    if (!strcmp(a, "--elf")) elf = v;
+    else if (!strcmp(a, "--link")) link = v;
+    else if (!strcmp(a, "--pose0")) { if (!parse3(v, pose[0])) return 2; }
+    else if (!strcmp(a, "--pose1")) { if (!parse3(v, pose[1])) return 2; }
+    else if (!strcmp(a, "--hold")) hold_s = atof(v);
+    else if (!strcmp(a, "--turn")) turn_s = atof(v);
+    else if (!strcmp(a, "--rate")) rate_dps = atof(v);
+    else if (!strcmp(a, "--missing")) mpu[atoi(v) & 1].present = 0;
+    else if (!strcmp(a, "--no-mag")) mpu[atoi(v) & 1].mag_present = 0;
+    else if (!strcmp(a, "--speed")) speed = atof(v);
+    else if (!strcmp(a, "--duration")) duration = atof(v);
+    else { fprintf(stderr, "sou_fitl: unknown option %s\n", a); return 2; }
+  }
+  if (!elf) { fprintf(stderr, "usage: sou_fitl --elf FILE [--link PATH] [options]\n"); return 2; }
+  for (int k = 0; k < 2; k++) { mpu_reset(k); mpu[k].ak[0x00] = 0x48; mpu[k].ak_last_sample = -1; }
+
+  elf_firmware_t fw;
+  memset(&fw, 0, sizeof fw);
+  if (elf_read_firmware(elf, &fw) != 0) { fprintf(stderr, "sou_fitl: cannot read %s\n", elf); return 1; }
+  avr = avr_make_mcu_by_name("atmega328p");
+  if (!avr) { fprintf(stderr, "sou_fitl: no atmega328p core\n"); return 1; }
+  avr_init(avr);
+  avr->log = quiet ? 0 : 1;
+  avr_load_firmware(avr, &fw);
+  avr->frequency = 16000000;
+
+  /* pty */
+  pty_master = posix_openpt(O_RDWR | O_NOCTTY);
+  if (pty_master < 0 || grantpt(pty_master) || unlockpt(pty_master)) { perror("sou_fitl: pty"); return 1; }
+  const char *slave = ptsname(pty_master);
+  int sfd = open(slave, O_RDWR | O_NOCTTY);
+  if (sfd >= 0) {
+    struct termios t;
+    tcgetattr(sfd, &t);
+    cfmakeraw(&t);
+    tcsetattr(sfd, TCSANOW, &t);
+    close(sfd);
+  }
+  fcntl(pty_master, F_SETFL, fcntl(pty_master, F_GETFL) | O_NONBLOCK);
+  if (link) {
+    unlink(link);
+    if (symlink(slave, link)) { perror("sou_fitl: symlink"); return 1; }
+  }
+  fprintf(stderr, "fitl pty %s%s%s\n", slave, link ? " link " : "", link ? link : "");
+  fflush(stderr);
+
+  /* UART */
+  uint32_t flags = 0;
+  avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &flags);
+  flags &= ~AVR_UART_FLAG_STDIO;
+  avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS('0'), &flags);
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT), uart_out_hook, NULL);
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON), uart_xon_hook, NULL);
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF), uart_xoff_hook, NULL);
+  uart_in = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
+
+  /* TWI */
+  twi_in = avr_io_getirq(avr, AVR_IOCTL_TWI_GETIRQ(0), TWI_IRQ_INPUT);
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TWI_GETIRQ(0), TWI_IRQ_OUTPUT), twi_hook, NULL);
+
+  /* probes */
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 5), probe_hook, (void *)0);
+  avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 4), probe_hook, (void *)1);
+
+  signal(SIGTERM, on_signal);
+  signal(SIGINT, on_signal);
+  signal(SIGPIPE, SIG_IGN);
+
+  double wall0 = now_s();
+  uint64_t next_poll = 16000, next_stats = 16000000;
+  int state = cpu_Running;
+  while (!stop && state != cpu_Done && state != cpu_Crashed) {
+    state = avr_run(avr);
+    if (avr->cycle < next_poll) continue;
+    next_poll = avr->cycle + 16000; /* every simulated ms */
+    if (uart_xon) {
+      uint8_t c;
+      if (read(pty_master, &c, 1) == 1) avr_raise_irq(uart_in, c);
+    }
+    if (avr->cycle >= next_stats) {
+      next_stats += 16000000;
+      stats(stderr);
+    }
+    double t = sim_t();
+    if (duration > 0 && t >= duration) break;
+    if (speed > 0) {
+      double ahead = t / speed - (now_s() - wall0);
+      if (ahead > 0.002) usleep((useconds_t)(ahead * 1e6));
+    }
+  }
+  stats(stderr);
+  if (link) unlink(link);
+  return state == cpu_Crashed ? 1 : 0;
+}

@@ -1,0 +1,260 @@
+//! Per-stream sequence accounting: the recorder's own guarantee that no sample is lost silently.
+//!
+//! A stream is one SOU of one rig within one bridge epoch. Every sequence number from the session's
+//! start to its end is, at the end, exactly one of: received (live or recovered) or lost (by range,
+//! with a reason). Zenoh's delivery is never trusted on its own (see the zenoh-ext late-joiner bug in
+//! FACTS.md): gaps are found here and filled explicitly from the bridge's history.
+
+use std::collections::BTreeSet;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+/// Identifies one stream.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+pub struct StreamId {
+    pub rig: String,
+    pub sou: String,
+    pub epoch: u64,
+}
+
+/// What to do with an offered sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Offer {
+    /// Record it; `recovered` if it filled a known gap.
+    Record { recovered: bool },
+    Duplicate,
+    /// Outside the session's sequence range.
+    Outside,
+}
+
+/// A range of sequence numbers known to be gone, and why.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LostRange {
+    pub from: u64,
+    pub to: u64,
+    pub reason: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct Stream {
+    /// First sequence number of the session (inclusive).
+    pub start: u64,
+    /// Last sequence number of the session (inclusive), once the session is stopping.
+    pub end: Option<u64>,
+    /// Every seq in `start..next` is accounted for (received or lost).
+    next: u64,
+    /// Received seqs ≥ `next`.
+    ahead: BTreeSet<u64>,
+    /// When the oldest currently missing seq was first noticed.
+    pub gap_since: Option<Instant>,
+    pub received: u64,
+    pub recovered: u64,
+    pub duplicates: u64,
+    pub lost: Vec<LostRange>,
+    pub first_t_us: Option<u64>,
+    pub last_t_us: Option<u64>,
+}
+
+impl Stream {
+    pub fn new(start: u64) -> Self {
+        Stream {
+            start,
+            end: None,
+            next: start,
+            ahead: BTreeSet::new(),
+            gap_since: None,
+            received: 0,
+            recovered: 0,
+            duplicates: 0,
+            lost: Vec::new(),
+            first_t_us: None,
+            last_t_us: None,
+        }
+    }
+
+    fn is_lost(&self, seq: u64) -> bool {
+        self.lost.iter().any(|r| (r.from..=r.to).contains(&seq))
+    }
+
+    /// Accounts a sample with `seq`, arriving at `now`.
+    pub fn offer(&mut self, seq: u64, t_us: u64, now: Instant) -> Offer {
+        if seq < self.start || self.end.is_some_and(|e| seq > e) {
+            return Offer::Outside;
+        }
+        if seq < self.next && !self.is_lost(seq) || self.ahead.contains(&seq) {
+            self.duplicates += 1;
+            return Offer::Duplicate;
+        }
+        let recovered = seq < self.highest().unwrap_or(0) || self.is_lost(seq);
+        if self.is_lost(seq) {
+            // Declared lost too early (it came after all): take it back.
+            self.unlose(seq);
+            self.received += 1;
+            self.recovered += 1;
+            return Offer::Record { recovered: true };
+        }
+        self.ahead.insert(seq);
+        while self.ahead.remove(&self.next) {
+            self.next += 1;
+        }
+        self.received += 1;
+        if recovered {
+            self.recovered += 1;
+        }
+        self.first_t_us = Some(self.first_t_us.map_or(t_us, |f| f.min(t_us)));
+        self.last_t_us = Some(self.last_t_us.map_or(t_us, |l| l.max(t_us)));
+        self.gap_since = if self.ahead.is_empty() { None } else { self.gap_since.or(Some(now)) };
+        Offer::Record { recovered }
+    }
+
+    fn unlose(&mut self, seq: u64) {
+        let mut out = Vec::new();
+        for r in self.lost.drain(..) {
+            if (r.from..=r.to).contains(&seq) {
+                if r.from < seq {
+                    out.push(LostRange { from: r.from, to: seq - 1, reason: r.reason.clone() });
+                }
+                if seq < r.to {
+                    out.push(LostRange { from: seq + 1, to: r.to, reason: r.reason });
+                }
+            } else {
+                out.push(r);
+            }
+        }
+        self.lost = out;
+    }
+
+    /// The highest seq received so far.
+    pub fn highest(&self) -> Option<u64> {
+        self.ahead.iter().next_back().copied().or(if self.next > self.start { Some(self.next - 1) } else { None })
+    }
+
+    /// Ranges (inclusive) not yet received nor declared lost, up to the highest received seq, or
+    /// up to `end` once it is known.
+    pub fn missing(&self) -> Vec<(u64, u64)> {
+        let top = match (self.end, self.highest()) {
+            (Some(e), _) => e,
+            (None, Some(h)) => h,
+            (None, None) => return Vec::new(),
+        };
+        let mut out = Vec::new();
+        let mut cur = self.next;
+        for &s in self.ahead.iter().chain(std::iter::once(&(top + 1))) {
+            if s > top + 1 {
+                break;
+            }
+            if s > cur {
+                out.push((cur, s - 1));
+            }
+            cur = cur.max(s + 1);
+        }
+        out.retain(|&(a, b)| a <= b && a <= top);
+        // Ranges already declared lost are not missing.
+        out.into_iter()
+            .flat_map(|(a, b)| {
+                let mut pieces = vec![(a, b)];
+                for l in &self.lost {
+                    pieces = pieces
+                        .into_iter()
+                        .flat_map(|(x, y)| {
+                            if l.to < x || l.from > y {
+                                vec![(x, y)]
+                            } else {
+                                let mut v = Vec::new();
+                                if x < l.from {
+                                    v.push((x, l.from - 1));
+                                }
+                                if l.to < y {
+                                    v.push((l.to + 1, y));
+                                }
+                                v
+                            }
+                        })
+                        .collect();
+                }
+                pieces
+            })
+            .collect()
+    }
+
+    /// Declares `from..=to` lost (only what is still missing in it).
+    pub fn mark_lost(&mut self, from: u64, to: u64, reason: &str) {
+        for (a, b) in self.missing() {
+            let (x, y) = (a.max(from), b.min(to));
+            if x <= y {
+                self.lost.push(LostRange { from: x, to: y, reason: reason.to_string() });
+            }
+        }
+        self.lost.sort_by_key(|r| r.from);
+        // Advance the watermark over lost seqs.
+        loop {
+            if self.ahead.remove(&self.next) {
+                self.next += 1;
+            } else if self.is_lost(self.next) && self.end.is_none_or(|e| self.next <= e) {
+                self.next += 1;
+            } else {
+                break;
+            }
+        }
+        if self.missing().is_empty() {
+            self.gap_since = None;
+        }
+    }
+
+    pub fn lost_count(&self) -> u64 {
+        self.lost.iter().map(|r| r.to - r.from + 1).sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gaps_are_found_and_filled() {
+        let now = Instant::now();
+        let mut s = Stream::new(10);
+        assert_eq!(s.offer(9, 0, now), Offer::Outside);
+        assert_eq!(s.offer(10, 0, now), Offer::Record { recovered: false });
+        assert_eq!(s.offer(13, 0, now), Offer::Record { recovered: false });
+        assert_eq!(s.missing(), vec![(11, 12)]);
+        assert!(s.gap_since.is_some());
+        assert_eq!(s.offer(12, 0, now), Offer::Record { recovered: true });
+        assert_eq!(s.offer(12, 0, now), Offer::Duplicate);
+        assert_eq!(s.missing(), vec![(11, 11)]);
+        assert_eq!(s.offer(11, 0, now), Offer::Record { recovered: true });
+        assert!(s.missing().is_empty() && s.gap_since.is_none());
+        assert_eq!((s.received, s.recovered, s.duplicates), (4, 2, 1));
+    }
+
+    #[test]
+    fn the_tail_is_missing_once_the_end_is_known() {
+        let now = Instant::now();
+        let mut s = Stream::new(0);
+        s.offer(0, 0, now);
+        s.offer(1, 0, now);
+        s.end = Some(4);
+        assert_eq!(s.missing(), vec![(2, 4)]);
+        assert_eq!(s.offer(5, 0, now), Offer::Outside);
+    }
+
+    #[test]
+    fn lost_is_by_range_and_can_be_taken_back() {
+        let now = Instant::now();
+        let mut s = Stream::new(0);
+        s.offer(0, 0, now);
+        s.offer(10, 0, now);
+        s.mark_lost(1, 9, "gone from the bridge's history");
+        assert!(s.missing().is_empty());
+        assert_eq!(s.lost_count(), 9);
+        assert_eq!(s.offer(5, 0, now), Offer::Record { recovered: true });
+        assert_eq!(s.lost_count(), 8);
+        assert_eq!(s.lost, vec![
+            LostRange { from: 1, to: 4, reason: "gone from the bridge's history".into() },
+            LostRange { from: 6, to: 9, reason: "gone from the bridge's history".into() },
+        ]);
+        s.offer(11, 0, now);
+        assert!(s.missing().is_empty());
+    }
+}
