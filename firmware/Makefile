@@ -7,7 +7,7 @@
 #   make SIM=1                simulation build (short calibration), for firmware/sim
 #   make BUILD=dir            output directory (default build, or build-sim-<line> with SIM=1)
 #   make host                 build/host/sou_host: the portable core compiled with g++
-#   make sim                  build/sim/sou_fitl: the simavr harness (libsimavr)
+#   make sim [SIMBIN=path]    build/sim/sou_fitl: the simavr harness (libsimavr)
 #   make flash PORT=/dev/ttyUSB0 [BAUD=115200|57600]   avrdude upload to a Nano
 #
 LINE ?= v1
@@ -102,8 +102,9 @@ build/host/sou_host: host/sou_host.cpp sou/madgwick.cpp sou/souline.cpp sou/madg
 	$(HOSTCXX) -O2 -Wall -Wextra -ffp-contract=off -o $@ host/sou_host.cpp sou/madgwick.cpp sou/souline.cpp
 
 # Firmware-in-the-loop harness.
-sim: build/sim/sou_fitl
-build/sim/sou_fitl: sim/sou_fitl.c
+SIMBIN ?= build/sim/sou_fitl
+sim: $(SIMBIN)
+$(SIMBIN): sim/sou_fitl.c
 	@mkdir -p $(dir $@)
 	cc -O2 -Wall -Wextra -std=gnu11 $(shell pkg-config --cflags simavr 2>/dev/null || echo -I/usr/include/simavr) \
 	   -o $@ $< $(shell pkg-config --libs simavr 2>/dev/null || echo -lsimavr) -lelf -lutil -lm -lpthread

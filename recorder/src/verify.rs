@@ -155,7 +155,10 @@ pub fn verify(dir: &Path) -> anyhow::Result<Report> {
             }
         }
         if !extra.is_empty() {
-            r.errors.push(format!("{name}: {} rows are not in the binary log (lines {:?}…)", extra.len(), &extra[..extra.len().min(5)]));
+            let msg = format!("{name}: {} rows are not in the binary log (lines {:?}…)", extra.len(), &extra[..extra.len().min(5)]);
+            // After a crash or a full disk the CSV can run past the binary log's last complete
+            // chunk; those rows are real samples, and `repair` rebuilds the CSV from the log.
+            if clean { r.errors.push(msg) } else { r.warnings.push(msg) }
         }
         let missing: i64 = want.values().sum();
         if missing > 0 {

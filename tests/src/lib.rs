@@ -31,10 +31,23 @@ pub struct Proc {
 impl Proc {
     /// Starts `bin(name)` with `args`; stdout is piped (read it with [`Proc::wait_output`]).
     pub fn start(name: &str, args: &[&str], log_dir: &Path) -> Proc {
+        Proc::start_in(None, name, args, log_dir)
+    }
+
+    /// Like [`Proc::start`], inside network namespace `netns` (`ip netns exec`) when given.
+    pub fn start_in(netns: Option<&str>, name: &str, args: &[&str], log_dir: &Path) -> Proc {
         let stderr = log_dir.join(format!("{name}-{}.stderr", std::process::id()));
         let stderr = unique(&stderr);
         let err = std::fs::File::create(&stderr).expect("stderr file");
-        let child = Command::new(bin(name))
+        let mut cmd = match netns {
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", ns]).arg(bin(name));
+                c
+            }
+            None => Command::new(bin(name)),
+        };
+        let child = cmd
             .args(args)
             .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()))
             .env_remove("RUST_BACKTRACE")
@@ -175,4 +188,79 @@ pub fn test_pty(link: &Path) -> TestPty {
     let _ = std::fs::remove_file(link);
     std::os::unix::fs::symlink(&slave_path, link).expect("symlink");
     TestPty { master: std::fs::File::from(pair.master), slave_path }
+}
+
+/// Runs a command to completion; panics with its output if it fails.
+pub fn sh(args: &[&str]) -> String {
+    let out = Command::new(args[0]).args(&args[1..]).output().unwrap_or_else(|e| panic!("{args:?}: {e}"));
+    assert!(out.status.success(), "{args:?} failed: {}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Why a root-only test cannot run here, if it cannot (not root, or a tool is missing).
+pub fn root_test_unavailable(tools: &[&str]) -> Option<String> {
+    if !nix::unistd::geteuid().is_root() {
+        return Some("needs root (network namespaces / mounts)".into());
+    }
+    for t in tools {
+        let found = Command::new("sh").args(["-c", &format!("command -v {t}")]).output().map(|o| o.status.success()).unwrap_or(false);
+        if !found {
+            return Some(format!("needs `{t}` (bash .ci/run installs it)"));
+        }
+    }
+    None
+}
+
+/// Two network namespaces joined by a veth pair: `a` at 10.77.<n>.1, `b` at 10.77.<n>.2. Removed on drop.
+pub struct NetPair {
+    pub a: String,
+    pub b: String,
+    pub ip_a: String,
+    pub ip_b: String,
+}
+
+impl NetPair {
+    pub fn new(tag: &str) -> NetPair {
+        let n = std::process::id() % 200 + 20;
+        let (a, b) = (format!("mocap-{tag}-a-{n}"), format!("mocap-{tag}-b-{n}"));
+        let _ = Command::new("ip").args(["netns", "del", &a]).output();
+        let _ = Command::new("ip").args(["netns", "del", &b]).output();
+        sh(&["ip", "netns", "add", &a]);
+        sh(&["ip", "netns", "add", &b]);
+        let (va, vb) = (format!("va{n}{}", &tag[..1]), format!("vb{n}{}", &tag[..1]));
+        sh(&["ip", "link", "add", &va, "netns", &a, "type", "veth", "peer", "name", &vb, "netns", &b]);
+        let (ip_a, ip_b) = (format!("10.77.{n}.1"), format!("10.77.{n}.2"));
+        sh(&["ip", "-n", &a, "addr", "add", &format!("{ip_a}/24"), "dev", &va]);
+        sh(&["ip", "-n", &b, "addr", "add", &format!("{ip_b}/24"), "dev", &vb]);
+        for (ns, dev) in [(&a, &va), (&b, &vb)] {
+            sh(&["ip", "-n", ns, "link", "set", dev, "up"]);
+            sh(&["ip", "-n", ns, "link", "set", "lo", "up"]);
+        }
+        NetPair { a, b, ip_a, ip_b }
+    }
+
+    /// Drops `percent` % of the packets each side sends (nftables, random), or all with 100.
+    pub fn loss(&self, percent: u32) {
+        for ns in [&self.a, &self.b] {
+            let _ = Command::new("ip").args(["netns", "exec", ns, "nft", "delete", "table", "inet", "mocaploss"]).output();
+            if percent == 0 {
+                continue;
+            }
+            sh(&["ip", "netns", "exec", ns, "nft", "add", "table", "inet", "mocaploss"]);
+            sh(&["ip", "netns", "exec", ns, "nft", "add chain inet mocaploss out { type filter hook output priority 0 ; }"]);
+            if percent >= 100 {
+                sh(&["ip", "netns", "exec", ns, "nft", "add", "rule", "inet", "mocaploss", "out", "oifname", "!=", "lo", "drop"]);
+            } else {
+                sh(&["ip", "netns", "exec", ns, "nft", "add", "rule", "inet", "mocaploss", "out", "oifname", "!=", "lo",
+                     "numgen", "random", "mod", "100", "<", &percent.to_string(), "drop"]);
+            }
+        }
+    }
+}
+
+impl Drop for NetPair {
+    fn drop(&mut self) {
+        let _ = Command::new("ip").args(["netns", "del", &self.a]).output();
+        let _ = Command::new("ip").args(["netns", "del", &self.b]).output();
+    }
 }

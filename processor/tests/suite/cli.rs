@@ -10,11 +10,27 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_mocap-process"))
 }
 
-fn tmp(name: &str) -> PathBuf {
+/// A scratch directory removed when the test ends (pass or fail).
+struct Tmp(PathBuf);
+
+impl Drop for Tmp {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+impl std::ops::Deref for Tmp {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+fn tmp(name: &str) -> Tmp {
     let d = std::env::temp_dir().join(format!("mocap-process-test-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
-    d
+    Tmp(d)
 }
 
 fn run(args: &[&str]) -> Output {

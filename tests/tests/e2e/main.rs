@@ -1,4 +1,5 @@
-//! End-to-end tests: the real binaries, real pseudo-terminals, real Zenoh sessions on loopback.
-//! One test binary, a module per area.
+//! End-to-end tests: the real binaries, real pseudo-terminals, real Zenoh sessions on loopback, and
+//! (as root) real network namespaces with injected packet loss. One test binary, a module per area.
 
 mod bridge;
+mod recorder;

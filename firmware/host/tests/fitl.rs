@@ -1,0 +1,413 @@
+//! Firmware in the loop: the real .elf in simavr (firmware/sim/sou_fitl.c: two virtual MPU-9250 +
+//! AK8963 answering from a scripted motion, UART bridged to a pty).
+//!
+//! * `bridge_sees_pose_rotation_and_unplug`: the v2 build, read by the real `sou-bridge`, received
+//!   over Zenoh on loopback. Lines parse; both sensors converge to the scripted pose within 1.5°;
+//!   yaw follows the scripted 30°/s turn; killing the simulator is seen as an unplug (liveliness
+//!   token deleted, port no longer open). Prints the line rate and the cycles per Madgwick update.
+//! * `v1_missing_sensor_and_id_command`: the default v1 build with sensor 1 absent, read from the
+//!   pty directly: `#` diagnostics, v1 lines with 180.00,0.00,0.00 for the missing node, node 0 at
+//!   the pose, and the `ID` command changes the id.
+//!
+//! Needs avr-gcc, cc, libsimavr-dev and libelf-dev (skips with a message otherwise). The bridge
+//! binary is `target/<profile>/sou-bridge` of the target dir this test was built in: build it first
+//! with `cargo build -p sou-bridge` (same CARGO_TARGET_DIR and profile); if it is missing the test
+//! runs that command itself.
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use mocap_fusion::{ArduinoAngles, Quat};
+use mocap_wire::line::parse_line;
+use mocap_wire::{decode, keys, Orientation, SouSample};
+use sou_firmware_tests::{have, make};
+use zenoh::sample::SampleKind;
+
+const POSE0: [f64; 3] = [20.0, -10.0, 30.0]; // roll, pitch, ZYX yaw (deg)
+const POSE1: [f64; 3] = [-15.0, 25.0, -60.0];
+const HOLD: f64 = 5.0;
+const TURN: f64 = 6.0;
+const RATE: f64 = 30.0; // deg/s about earth z
+
+// Small helpers in the style of the workspace's mocap-tests crate (kept local so this crate does not
+// depend on it).
+
+/// A Zenoh peer on loopback (no multicast scouting, ephemeral port) and its locator.
+async fn loopback_session() -> (zenoh::Session, String) {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"peer\"").unwrap();
+    c.insert_json5("listen/endpoints", "[\"tcp/127.0.0.1:0\"]").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let s = zenoh::open(c).await.expect("zenoh session");
+    let loc = s.info().locators().await.into_iter().next().expect("a listening locator").to_string();
+    (s, loc)
+}
+
+/// Queries `key` once; the first reply's payload as JSON.
+async fn query_json(session: &zenoh::Session, key: &str) -> Option<serde_json::Value> {
+    let replies = session.get(key).timeout(Duration::from_secs(2)).await.ok()?;
+    let reply = replies.recv_async().await.ok()?;
+    let bytes = match reply.result() {
+        Ok(s) => s.payload().to_bytes().to_vec(),
+        Err(e) => e.payload().to_bytes().to_vec(),
+    };
+    serde_json::from_slice(&bytes).ok()
+}
+
+/// Polls `f` every 50 ms until it returns `Some` or `within` passes.
+async fn eventually<T, F, Fut>(within: Duration, mut f: F) -> Option<T>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Option<T>>,
+{
+    let deadline = Instant::now() + within;
+    loop {
+        if let Some(v) = f().await {
+            return Some(v);
+        }
+        if Instant::now() >= deadline {
+            return None;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// A child process killed when dropped; stderr in a file.
+struct Proc {
+    child: Child,
+    stderr: PathBuf,
+}
+impl Proc {
+    fn start(bin: &Path, args: &[&str], dir: &Path) -> Proc {
+        let name = bin.file_name().unwrap().to_string_lossy().to_string();
+        let stderr = dir.join(format!("{name}.stderr"));
+        let child = Command::new(bin)
+            .args(args)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&stderr).unwrap())
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        Proc { child, stderr }
+    }
+    /// SIGINT, then wait up to `within`; true if it exited successfully.
+    fn interrupt(mut self, within: Duration) -> bool {
+        let _ = Command::new("kill").arg("-INT").arg(self.child.id().to_string()).status();
+        let deadline = Instant::now() + within;
+        while Instant::now() < deadline {
+            if let Ok(Some(st)) = self.child.try_wait() {
+                return st.success();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        false
+    }
+    fn stderr_text(&self) -> String {
+        std::fs::read_to_string(&self.stderr).unwrap_or_default()
+    }
+}
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn tools_present() -> bool {
+    let simavr = Path::new("/usr/include/simavr/sim_avr.h").exists();
+    let ok = have("avr-gcc") && have("cc") && have("make") && simavr;
+    if !ok {
+        eprintln!("SKIP: firmware-in-the-loop needs avr-gcc, cc, make, libsimavr-dev and libelf-dev");
+    }
+    ok
+}
+
+static BUILD_LOCK: Mutex<()> = Mutex::new(());
+
+/// Builds the simulation firmware (`SIM=1`, short calibration) and the harness; returns (elf, harness).
+fn build(line: &str) -> (PathBuf, PathBuf) {
+    let _g = BUILD_LOCK.lock().unwrap();
+    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    let b = tmp.join(format!("fitl-{line}"));
+    let harness = tmp.join("sou_fitl");
+    make(&["SIM=1", &format!("LINE={line}"), &format!("BUILD={}", b.display())]);
+    make(&["sim", &format!("SIMBIN={}", harness.display())]);
+    (b.join("sou.elf"), harness)
+}
+
+fn sou_bridge() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let profile_dir = exe.parent().and_then(Path::parent).unwrap().to_path_buf();
+    let bin = profile_dir.join("sou-bridge");
+    if !bin.exists() {
+        let target = profile_dir.parent().unwrap();
+        let release = profile_dir.file_name().is_some_and(|n| n == "release");
+        eprintln!("building sou-bridge into {}", target.display());
+        let mut c = Command::new(env!("CARGO"));
+        c.args(["build", "-p", "sou-bridge"]).env("CARGO_TARGET_DIR", target);
+        if release {
+            c.arg("--release");
+        }
+        assert!(c.status().unwrap().success(), "cargo build -p sou-bridge failed");
+    }
+    assert!(bin.exists(), "{} missing", bin.display());
+    bin
+}
+
+struct Sim {
+    child: Child,
+    stderr: PathBuf,
+}
+impl Sim {
+    fn start(harness: &Path, elf: &Path, link: &Path, extra: &[&str], dir: &Path) -> Sim {
+        let stderr = dir.join(format!("fitl-{}.stderr", link.file_name().unwrap().to_string_lossy()));
+        let child = Command::new(harness)
+            .arg("--elf")
+            .arg(elf)
+            .arg("--link")
+            .arg(link)
+            .args(["--quiet", "--hold", &HOLD.to_string(), "--turn", &TURN.to_string(), "--rate", &RATE.to_string()])
+            .args(["--pose0", &format!("{},{},{}", POSE0[0], POSE0[1], POSE0[2])])
+            .args(["--pose1", &format!("{},{},{}", POSE1[0], POSE1[1], POSE1[2])])
+            .args(extra)
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&stderr).unwrap())
+            .spawn()
+            .expect("starting sou_fitl");
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while !link.exists() {
+            assert!(Instant::now() < deadline, "sou_fitl did not create {}", link.display());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        Sim { child, stderr }
+    }
+    fn stats(&self) -> Vec<String> {
+        std::fs::read_to_string(&self.stderr).unwrap_or_default().lines().filter(|l| l.starts_with("fitl t=")).map(str::to_string).collect()
+    }
+}
+impl Drop for Sim {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn stat(line: &str, key: &str) -> f64 {
+    line.split_whitespace()
+        .find_map(|kv| kv.strip_prefix(&format!("{key}=")))
+        .unwrap_or_else(|| panic!("no {key} in {line}"))
+        .parse()
+        .unwrap()
+}
+
+fn rad(d: f64) -> f64 {
+    d.to_radians()
+}
+
+/// The scripted sensor → NWU orientation of sensor k at simulated time t.
+fn truth(k: usize, t: f64) -> Quat<f64> {
+    let p = if k == 0 { POSE0 } else { POSE1 };
+    let psi = RATE * (t - HOLD).clamp(0.0, TURN);
+    Quat::from_axis_angle([0.0, 0.0, 1.0], rad(psi)) * Quat::from_euler_zyx(rad(p[0]), rad(p[1]), rad(p[2]))
+}
+
+fn wrap180(d: f64) -> f64 {
+    (d + 540.0).rem_euclid(360.0) - 180.0
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bridge_sees_pose_rotation_and_unplug() {
+    if !tools_present() {
+        return;
+    }
+    let (elf, harness) = build("v2");
+    let bridge_bin = sou_bridge();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (session, loc) = loopback_session().await;
+    let rig = "fitl1";
+    let got: Arc<Mutex<Vec<SouSample>>> = Default::default();
+    let g = got.clone();
+    session
+        .declare_subscriber(keys::sou_all(rig))
+        .callback(move |s| {
+            if let Ok(x) = decode::<SouSample>(&s.payload().to_bytes()) {
+                g.lock().unwrap().push(x)
+            }
+        })
+        .background()
+        .await
+        .unwrap();
+    let alive: Arc<Mutex<Vec<(String, SampleKind, Instant)>>> = Default::default();
+    let a = alive.clone();
+    session
+        .liveliness()
+        .declare_subscriber(keys::alive_all(rig))
+        .callback(move |s| {
+            let sou = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
+            a.lock().unwrap().push((sou, s.kind(), Instant::now()));
+        })
+        .background()
+        .await
+        .unwrap();
+
+    let link = d.join("ttySOU0");
+    let mut sim = Sim::start(&harness, &elf, &link, &[], d);
+    let log = d.join("bridge.log");
+    let bridge = Proc::start(
+        &bridge_bin,
+        &["--rig", rig, "--port", link.to_str().unwrap(), "--log", log.to_str().unwrap(), "--connect", &loc,
+          "--no-multicast-scouting", "--rescan", "0.2", "--silence", "1"],
+        d,
+    );
+    // Run through boot + calibration, the hold, the turn and 3 s after it (real time).
+    let t_end = HOLD + TURN + 3.0;
+    let ok = eventually(Duration::from_secs(60), || {
+        let last = sim.stats().last().map(|l| stat(l, "t")).unwrap_or(0.0);
+        async move { (last >= t_end).then_some(()) }
+    })
+    .await;
+    assert!(ok.is_some(), "simulation too slow; stats: {:?}", sim.stats());
+    let status = query_json(&session, &keys::bridge_status(rig)).await.expect("bridge status");
+    let stats = sim.stats();
+    let last = stats.last().unwrap().clone();
+
+    // Unplug: kill the simulator.
+    let killed = Instant::now();
+    let _ = sim.child.kill();
+    let _ = sim.child.wait();
+    let gone = eventually(Duration::from_secs(10), || {
+        let a = alive.clone();
+        async move { a.lock().unwrap().iter().any(|(s, k, t)| s == "N0" && *k == SampleKind::Delete && *t >= killed).then_some(()) }
+    })
+    .await;
+    let after = query_json(&session, &keys::bridge_status(rig)).await.expect("bridge status after the kill");
+    let bridge_err = bridge.stderr_text();
+    let ok = bridge.interrupt(Duration::from_secs(10));
+    assert!(ok, "the bridge did not exit cleanly; stderr:\n{bridge_err}");
+
+    let samples = got.lock().unwrap().clone();
+    assert!(samples.len() > 300, "only {} samples; status {status}", samples.len());
+    let port = &status["ports"][0];
+    assert_eq!(port["rejected_total"].as_u64(), Some(0), "the bridge rejected lines: {port}");
+    assert!(port["diagnostics"].as_u64().unwrap() >= 5, "diagnostic lines not seen: {port}");
+    assert!(gone.is_some(), "no liveliness Delete after killing the simulator: {:?}", alive.lock().unwrap());
+    let st = after["ports"][0]["state"].as_str().unwrap_or("").to_string();
+    assert_ne!(st, "open", "port still open after the kill: {after}");
+
+    // Per sample: device time (simulated µs since reset) and both orientations.
+    let mut errs_hold = [0.0f64; 2];
+    let mut yaw_err_turn = [0.0f64; 2];
+    let mut errs_end = [0.0f64; 2];
+    let mut seqs = Vec::new();
+    let mut t_first = f64::MAX;
+    let mut t_last = 0.0f64;
+    for s in &samples {
+        let dev = s.device.expect("v2 samples carry the device stamp");
+        assert_eq!(dev.flags, 0x0f, "both sensors present with magnetometers");
+        seqs.push(dev.seq);
+        let t = dev.t_us as f64 / 1e6;
+        t_first = t_first.min(t);
+        t_last = t_last.max(t);
+        for k in 0..2 {
+            let Some(Orientation::Quat { w, x, y, z }) = s.nodes[k] else { panic!("node {k} missing: {s:?}") };
+            let q = Quat::new(w, x, y, z);
+            let want = truth(k, t);
+            let err = q.angle_to(want).to_degrees();
+            let (a, b) = (ArduinoAngles::from_quat(q), ArduinoAngles::from_quat(want));
+            let euler_err = [wrap180(a.yaw - b.yaw), a.pitch - b.pitch, wrap180(a.roll - b.roll)];
+            if t > HOLD - 2.5 && t < HOLD - 0.05 {
+                errs_hold[k] = errs_hold[k].max(err);
+                for e in euler_err {
+                    assert!(e.abs() <= 1.5, "sensor {k} t={t:.3}: angles {a:?} vs the pose {b:?}");
+                }
+            }
+            if t > HOLD + 0.5 && t < HOLD + TURN - 0.05 {
+                yaw_err_turn[k] = yaw_err_turn[k].max(euler_err[0].abs());
+            }
+            if t > HOLD + TURN + 1.0 {
+                errs_end[k] = errs_end[k].max(err);
+            }
+        }
+    }
+    let span = t_last - t_first;
+    let rate = samples.len() as f64 / span;
+    println!(
+        "FITL v2 via sou-bridge: {} samples over {span:.2} s simulated = {rate:.1} lines/s; bridge lines_per_s {}; \
+         harness: {last}",
+        samples.len(),
+        status["sous"][0]["lines_per_s"]
+    );
+    println!(
+        "max error to the pose before the turn: {:.3}° / {:.3}°; |yaw error| during the turn {:.3}° / {:.3}°; after {:.3}° / {:.3}°",
+        errs_hold[0], errs_hold[1], yaw_err_turn[0], yaw_err_turn[1], errs_end[0], errs_end[1]
+    );
+    println!("Madgwick update: {} cycles mean ({:.2} ms at 16 MHz), line formatting {} cycles", stat(&last, "fuse_cyc"), stat(&last, "fuse_cyc") / 16e3, stat(&last, "fmt_cyc"));
+    assert!(errs_hold.iter().all(|e| *e <= 1.5), "pose not reached: {errs_hold:?}");
+    assert!(yaw_err_turn.iter().all(|e| *e <= 2.0), "yaw does not follow the turn: {yaw_err_turn:?}");
+    assert!(errs_end.iter().all(|e| *e <= 1.5), "final pose: {errs_end:?}");
+    assert!(seqs.windows(2).all(|w| w[1] > w[0]), "device seq not increasing");
+    let gaps: u64 = seqs.windows(2).map(|w| (w[1] - w[0] - 1) as u64).sum();
+    assert!(gaps <= 2, "{gaps} lines lost between the firmware and the bridge");
+    assert!(rate >= 60.0, "{rate:.1} lines/s < 60");
+    assert_eq!(stat(&last, "conflicts"), 0.0, "both MPUs had their bypass on at once");
+    let fuse = stat(&last, "fuse_cyc");
+    assert!(fuse > 10_000.0 && fuse < 80_000.0, "{fuse}");
+}
+
+#[test]
+fn v1_missing_sensor_and_id_command() {
+    if !tools_present() {
+        return;
+    }
+    let (elf, harness) = build("v1");
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("ttyV1");
+    let mut sim = Sim::start(&harness, &elf, &link, &["--missing", "1", "--speed", "2", "--duration", "9"], dir.path());
+    let port = std::fs::OpenOptions::new().read(true).write(true).open(&link).expect("open the pty");
+    let mut w = port.try_clone().unwrap();
+    let mut lines = Vec::new();
+    let mut sent = false;
+    for l in BufReader::new(port).split(b'\n') {
+        let Ok(l) = l else { break }; // EIO: the simulator exited
+        let l = String::from_utf8(l).unwrap().trim_end_matches('\r').to_string();
+        if !sent && l == "# calibration done" {
+            w.write_all(b"ID N7\n").unwrap();
+            sent = true;
+        }
+        lines.push(l);
+    }
+    let _ = sim.child.wait();
+    let diags: Vec<&String> = lines.iter().filter(|l| l.starts_with('#')).collect();
+    println!("{} lines, diagnostics: {diags:#?}", lines.len());
+    assert!(diags.iter().any(|l| l.contains("0x69") && l.contains("no answer")), "{diags:?}");
+    assert!(diags.iter().any(|l| l.contains("0x69") && l.contains("missing")), "{diags:?}");
+    assert!(diags.iter().any(|l| *l == "# id N7 (eeprom)"), "{diags:?}");
+    let mut n = [0usize; 2];
+    let mut err = 0.0f64;
+    for l in lines.iter().filter(|l| !l.starts_with('#')) {
+        let p = parse_line(l.as_bytes()).unwrap_or_else(|e| panic!("{l}: {e}")).unwrap();
+        let id = if p.sou == "N0" { 0 } else { 1 };
+        assert!(p.sou == "N0" || p.sou == "N7", "{l}");
+        n[id] += 1;
+        assert!(l.ends_with(",180.00,0.00,0.00"), "the missing sensor's fields: {l}");
+        if let Some(Orientation::SouEuler { yaw, pitch, roll }) = p.nodes[0] {
+            let want = ArduinoAngles::from_quat(Quat::from_euler_zyx(rad(POSE0[0]), rad(POSE0[1]), rad(POSE0[2])));
+            // Before the turn only (the stream has no time stamps; the first 150 lines after calibration).
+            if n[0] + n[1] < 150 {
+                err = err.max(wrap180(yaw - want.yaw).abs()).max((pitch - want.pitch).abs()).max(wrap180(roll - want.roll).abs());
+            }
+        }
+    }
+    println!("v1: {} lines as N0, {} as N7; max angle error before the turn {err:.3}°", n[0], n[1]);
+    assert!(n[0] >= 1 && n[1] > 100, "{n:?}");
+    assert!(err <= 1.5, "{err}");
+    let last = sim.stats().last().cloned().unwrap();
+    println!("harness: {last}");
+}

@@ -1,0 +1,303 @@
+//! mocap-record against the real bridge: late start, remote control with two recorders, kill -9 and
+//! repair, disk full, and a lossy link with a blackout between two network namespaces.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Duration;
+
+use mocap_tests::{eventually, loopback_session, query_json, root_test_unavailable, sh, NetPair, Proc};
+use mocap_wire::keys;
+
+fn ctl(args: &[&str], d: &Path) -> (bool, serde_json::Value) {
+    let mut p = Proc::start("mocap-record", args, d);
+    let (ok, out) = p.wait_output(Duration::from_secs(90));
+    // One reply per recorder, pretty-printed JSON objects one after another.
+    let v = serde_json::Deserializer::from_str(&out).into_iter::<serde_json::Value>().next().and_then(Result::ok);
+    (ok, v.unwrap_or(serde_json::Value::Null))
+}
+
+fn session_json(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("session.json")).unwrap()).unwrap()
+}
+
+fn verify(dir: &Path, d: &Path) -> (bool, String) {
+    let mut p = Proc::start("mocap-record", &["verify", dir.to_str().unwrap()], d);
+    p.wait_output(Duration::from_secs(60))
+}
+
+/// The bridge's log lines per SOU, in order (line k of an SOU is its seq k in this bridge run).
+fn bridge_log(path: &Path) -> BTreeMap<String, Vec<String>> {
+    let mut m: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for l in std::fs::read_to_string(path).unwrap().lines() {
+        m.entry(l.split(',').nth(1).unwrap().to_string()).or_default().push(l.to_string());
+    }
+    m
+}
+
+/// The session's raw.csv rows per SOU.
+fn session_rows(dir: &Path) -> BTreeMap<String, Vec<String>> {
+    let mut m: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for l in std::fs::read_to_string(dir.join("raw.csv")).unwrap().lines().skip(1) {
+        m.entry(l.split(',').nth(1).unwrap().to_string()).or_default().push(l.to_string());
+    }
+    m
+}
+
+/// Every sample the bridge logged between a stream's first and last seq is in the session, in
+/// order, and session.json says nothing was lost.
+fn assert_lossless(session: &Path, log: &Path) {
+    let meta = session_json(session);
+    let logged = bridge_log(log);
+    let rows = session_rows(session);
+    let streams = meta["streams"].as_array().unwrap();
+    assert!(!streams.is_empty(), "no streams: {meta}");
+    for s in streams {
+        let sou = s["sou"].as_str().unwrap();
+        let (first, last) = (s["first_seq"].as_u64().unwrap() as usize, s["last_seq"].as_u64().unwrap() as usize);
+        assert_eq!(s["lost"], 0, "{sou}: {s}");
+        let want: Vec<String> = logged[sou][first..=last].to_vec();
+        let mut got = rows[sou].clone();
+        got.sort_by_key(|r| r.split(',').next().unwrap().parse::<u64>().unwrap());
+        let mut want_sorted = want.clone();
+        want_sorted.sort_by_key(|r| r.split(',').next().unwrap().parse::<u64>().unwrap());
+        assert_eq!(got.len(), want.len(), "{sou}: session has {} rows, the bridge logged {} in seq {first}..={last}", got.len(), want.len());
+        assert_eq!(got, want_sorted, "{sou}: rows differ from the bridge's log");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn late_start_remote_control_two_recorders_kill9_and_repair() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (session, loc) = loopback_session().await;
+    let rig = "rec1";
+    let log = d.join("bridge.log");
+    let _sim = Proc::start("sou-sim", &["--count", "3", "--dir", d.to_str().unwrap(), "--duration", "60", "--boot", "0.2"], d);
+    let glob = format!("{}/ttySOU*", d.display());
+    let _bridge = Proc::start(
+        "sou-bridge",
+        &["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--connect", &loc, "--listen", "tcp/127.0.0.1:0",
+          "--no-multicast-scouting", "--rescan", "0.2"],
+        d,
+    );
+    let status_key = keys::bridge_status(rig);
+    let up = eventually(Duration::from_secs(20), || async {
+        let s = query_json(&session, &status_key, None).await?;
+        (s["sous"].as_array()?.len() == 3).then_some(())
+    })
+    .await;
+    assert!(up.is_some(), "bridge never delivered 3 SOUs");
+    // Data has been flowing for a while when the recorders come up.
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    let z = ["--connect", loc.as_str(), "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
+    let out_lap = d.join("lap");
+    let out_pi = d.join("pi");
+    let mut lap_args = vec!["run", "--out", out_lap.to_str().unwrap(), "--rig", rig, "--recorder", "lap"];
+    lap_args.extend_from_slice(&z);
+    let lap = Proc::start("mocap-record", &lap_args, d);
+    let mut pi_args = vec!["run", "--out", out_pi.to_str().unwrap(), "--rig", rig, "--recorder", "pi"];
+    pi_args.extend_from_slice(&z);
+    let mut pi = Proc::start("mocap-record", &pi_args, d);
+    let c = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = vec!["ctl".into(), "--rig".into(), rig.into()];
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v.extend(["--connect", loc.as_str(), "--no-multicast-scouting"].iter().map(|s| s.to_string()));
+        v
+    };
+    let run = |args: Vec<String>| {
+        let a: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+        ctl(&a, d)
+    };
+    // Both recorders answer status for themselves.
+    let st = eventually(Duration::from_secs(20), || async {
+        let (ok, v) = run(c(&["--recorder", "pi", "status"]));
+        (ok && v["recorder"] == "pi").then_some(v)
+    })
+    .await
+    .expect("recorder pi never answered");
+    assert_eq!(st["recording"], false);
+    // Start lap's session while data flows; the bridge's seqs just before and after bound its start.
+    let before = query_json(&session, &status_key, None).await.unwrap();
+    let (ok, r) = run(c(&["--recorder", "lap", "start", "walk01"]));
+    assert!(ok, "start failed: {r}");
+    let after = query_json(&session, &status_key, None).await.unwrap();
+    let (ok, r) = run(c(&["--recorder", "lap", "start", "again"]));
+    assert!(!ok && r["error"].as_str().unwrap().contains("already recording"), "{r}");
+    let (ok, r) = run(c(&["--recorder", "pi", "start", "walk01"]));
+    assert!(ok && r["session"] == "walk01", "{r}");
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let (ok, r) = run(c(&["--recorder", "lap", "mark", "jump", "now"]));
+    assert!(ok, "{r}");
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let (ok, r) = run(c(&["--recorder", "lap", "stop"]));
+    assert!(ok, "stop failed: {r}");
+    assert_eq!(r["lost"], 0, "{r}");
+    assert!(r["summary"].as_str().unwrap().starts_with("Time Frame: "), "{r}");
+    // pi is still recording: only lap stopped.
+    let (_, st) = run(c(&["--recorder", "pi", "status"]));
+    assert_eq!(st["recording"], true, "{st}");
+
+    let s1 = out_lap.join("walk01");
+    let meta = session_json(&s1);
+    assert_eq!(meta["status"], "stopped");
+    assert_eq!(meta["annotations"][0]["text"], "jump now");
+    assert_eq!(meta["sous"], serde_json::json!(["N0", "N1", "N2"]));
+    for s in meta["streams"].as_array().unwrap() {
+        let sou = s["sou"].as_str().unwrap();
+        let next = |st: &serde_json::Value| {
+            st["sous"].as_array().unwrap().iter().find(|x| x["sou"] == sou).unwrap()["next_seq"].as_u64().unwrap()
+        };
+        let first = s["first_seq"].as_u64().unwrap();
+        assert!(next(&before) <= first && first <= next(&after), "{sou}: session starts at {first}, asked between {} and {}", next(&before), next(&after));
+    }
+    let (ok, out) = verify(&s1, d);
+    assert!(ok, "verify failed:\n{out}");
+    assert_lossless(&s1, &log);
+
+    // kill -9 the second recorder mid-session: verify accepts what was written; repair settles it.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    pi.signal(nix::sys::signal::Signal::SIGKILL);
+    let _ = pi.wait_output(Duration::from_secs(5));
+    let s2 = out_pi.join("walk01");
+    let (ok, out) = verify(&s2, d);
+    assert!(ok, "verify rejected a killed session:\n{out}");
+    assert!(out.contains("not closed cleanly"), "{out}");
+    let mut rep = Proc::start("mocap-record", &["repair", s2.to_str().unwrap()], d);
+    let (ok, out) = rep.wait_output(Duration::from_secs(60));
+    assert!(ok, "repair failed: {out}");
+    let (ok, out) = verify(&s2, d);
+    assert!(ok && !out.contains("warning"), "verify after repair:\n{out}");
+    let repaired = session_json(&s2);
+    assert!(repaired["status"].as_str().unwrap().starts_with("repaired"));
+    let n: u64 = repaired["streams"].as_array().unwrap().iter().map(|s| s["received"].as_u64().unwrap()).sum();
+    assert!(n > 100, "repair kept only {n} samples");
+    // A restarted recorder never overwrites a session.
+    let mut again = vec!["run", "--out", out_pi.to_str().unwrap(), "--rig", rig, "--recorder", "pi", "--name", "walk01"];
+    again.extend_from_slice(&z);
+    let pi2 = Proc::start("mocap-record", &again, d);
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let (ok, _) = pi2.interrupt(Duration::from_secs(30));
+    assert!(ok);
+    assert!(out_pi.join("walk01-2").join("session.json").exists());
+    assert_eq!(session_json(&s2)["status"], repaired["status"], "the old session was touched");
+    drop(lap);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn disk_full_closes_the_session_cleanly() {
+    if let Some(why) = root_test_unavailable(&["mount"]) {
+        println!("SKIPPED disk_full_closes_the_session_cleanly: {why}");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let small = d.join("small");
+    std::fs::create_dir(&small).unwrap();
+    sh(&["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", small.to_str().unwrap()]);
+    struct Unmount(std::path::PathBuf);
+    impl Drop for Unmount {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("umount").arg(&self.0).output();
+        }
+    }
+    let _u = Unmount(small.clone());
+    let (session, loc) = loopback_session().await;
+    let rig = "full1";
+    let _sim = Proc::start("sou-sim", &["--count", "6", "--rate", "100", "--dir", d.to_str().unwrap(), "--duration", "40", "--boot", "0.1"], d);
+    let glob = format!("{}/ttySOU*", d.display());
+    let _bridge = Proc::start("sou-bridge", &["--rig", rig, "--port", &glob, "--connect", &loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting", "--rescan", "0.2"], d);
+    let status_key = keys::bridge_status(rig);
+    assert!(eventually(Duration::from_secs(20), || query_json(&session, &status_key, None)).await.is_some());
+    let mut rec = Proc::start(
+        "mocap-record",
+        &["run", "--out", small.to_str().unwrap(), "--rig", rig, "--recorder", "full", "--name", "big", "--connect", &loc,
+          "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"],
+        d,
+    );
+    // 96 KiB fill up within seconds at 600 samples/s; the recorder closes the session and goes on.
+    let s = small.join("big");
+    let status = || -> Option<String> {
+        let text = std::fs::read_to_string(s.join("session.json")).ok()?;
+        let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+        v["status"].as_str().filter(|st| st.starts_with("failed")).map(|st| st.to_string())
+    };
+    let noticed = eventually(Duration::from_secs(30), || async {
+        (status().is_some() || rec.stderr_text().contains("closed after a write error")).then_some(())
+    })
+    .await;
+    assert!(noticed.is_some(), "the recorder never noticed the full disk:\n{}", rec.stderr_text());
+    let failed = status();
+    let stderr = rec.stderr_text();
+    let (ok, _) = rec.wait_output(Duration::from_millis(10));
+    let _ = ok;
+    match failed {
+        Some(st) => assert!(st.contains("No space left") || st.contains("space"), "{st}"),
+        // session.json itself could not be rewritten on the full disk: the error must be in the log.
+        None => assert!(stderr.contains("No space left"), "no clear disk-full error:\n{stderr}"),
+    }
+    assert!(stderr.contains("No space left"), "{stderr}");
+    let (ok, out) = verify(&s, d);
+    assert!(ok, "verify rejected what was written before the disk filled:\n{out}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lossy_link_with_blackout_loses_nothing() {
+    if let Some(why) = root_test_unavailable(&["ip", "nft"]) {
+        println!("SKIPPED lossy_link_with_blackout_loses_nothing: {why}");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let net = NetPair::new("rec");
+    let rig = "wifi";
+    let log = d.join("bridge.log");
+    let bridge_ep = format!("tcp/{}:7447", net.ip_a);
+    let _sim = Proc::start_in(Some(&net.a), "sou-sim", &["--count", "6", "--dir", d.to_str().unwrap(), "--duration", "60", "--boot", "0.2"], d);
+    let glob = format!("{}/ttySOU*", d.display());
+    let bridge = Proc::start_in(
+        Some(&net.a),
+        "sou-bridge",
+        &["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--listen", &bridge_ep, "--no-multicast-scouting", "--rescan", "0.2"],
+        d,
+    );
+    std::thread::sleep(Duration::from_secs(2));
+    let out = d.join("sessions");
+    let rec_ep = format!("tcp/{}:7448", net.ip_b);
+    let rec = Proc::start_in(
+        Some(&net.b),
+        "mocap-record",
+        &["run", "--out", out.to_str().unwrap(), "--rig", rig, "--recorder", "laptop", "--name", "lossy", "--connect", &bridge_ep,
+          "--listen", &rec_ep, "--no-multicast-scouting", "--stop-timeout", "30"],
+        d,
+    );
+    let s = out.join("lossy");
+    std::thread::sleep(Duration::from_secs(4));
+    assert!(s.join("session.json").exists(), "session did not start: {}", rec.stderr_text());
+    net.loss(20);
+    std::thread::sleep(Duration::from_secs(8));
+    net.loss(100);
+    std::thread::sleep(Duration::from_secs(6));
+    net.loss(20);
+    std::thread::sleep(Duration::from_secs(5));
+    net.loss(0);
+    std::thread::sleep(Duration::from_secs(3));
+    let mut stop = Proc::start_in(
+        Some(&net.b),
+        "mocap-record",
+        &["ctl", "--rig", rig, "--recorder", "laptop", "stop", "--connect", &rec_ep, "--no-multicast-scouting"],
+        d,
+    );
+    let (ok, reply) = stop.wait_output(Duration::from_secs(90));
+    assert!(ok, "ctl stop failed: {reply}\n{}", stop.stderr_text());
+    let meta = session_json(&s);
+    assert_eq!(meta["status"], "stopped", "{meta}");
+    let recovered: u64 = meta["streams"].as_array().unwrap().iter().map(|x| x["recovered"].as_u64().unwrap()).sum();
+    println!("lossy link: recovered {recovered} samples; {}", reply.lines().filter(|l| l.contains("received") || l.contains("lost")).collect::<Vec<_>>().join(" "));
+    assert!(recovered > 0, "the blackout should have forced recovery: {meta}");
+    let (ok, v) = verify(&s, d);
+    assert!(ok, "verify:\n{v}");
+    let (ok, _) = bridge.interrupt(Duration::from_secs(15));
+    assert!(ok, "bridge did not stop cleanly");
+    assert_lossless(&s, &log);
+    drop(rec);
+}
