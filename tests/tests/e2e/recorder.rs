@@ -275,8 +275,9 @@ async fn lossy_link_with_blackout_loses_nothing() {
     assert!(s.join("session.json").exists(), "session did not start: {}", rec.stderr_text());
     net.loss(20);
     std::thread::sleep(Duration::from_secs(8));
+    // Longer than Zenoh's 10 s lease: the session drops and must reconnect and recover.
     net.loss(100);
-    std::thread::sleep(Duration::from_secs(6));
+    std::thread::sleep(Duration::from_secs(12));
     net.loss(20);
     std::thread::sleep(Duration::from_secs(5));
     net.loss(0);
