@@ -5,6 +5,7 @@
 #   make SOU_ID=N3            build-time default id (EEPROM, set with "ID N3", wins)
 #   make CAL_MS=20000         start-up calibration length in ms (default 10000; SIM=1: 1000)
 #   make SIM=1                simulation build (short calibration), for firmware/sim
+#   make MAG_CAL=file.h       use this magnetometer correction instead of sou/mag_cal.h
 #   make BUILD=dir            output directory (default build, or build-sim-<line> with SIM=1)
 #   make host                 build/host/sou_host: the portable core compiled with g++
 #   make sim [SIMBIN=path]    build/sim/sou_fitl: the simavr harness (libsimavr)
@@ -21,6 +22,8 @@ CAL_MS ?= 10000
 BUILD ?= build
 endif
 BETA ?= 0.1f
+# Magnetometer correction header (default sou/mag_cal.h, the committed identity).
+MAG_CAL ?= sou/mag_cal.h
 I2C_HZ ?= 400000
 PORT ?= /dev/ttyUSB0
 BAUD ?= 115200
@@ -46,10 +49,11 @@ DEFS := -mmcu=$(MCU) -DF_CPU=16000000L -DARDUINO=10807 -DARDUINO_AVR_NANO -DARDU
 INCS := -I$(CORE) -I$(VARIANT) -I$(WIRE) -Isou
 OPT := -Os -ffunction-sections -fdata-sections -flto -mcall-prologues
 CFLAGS := $(DEFS) $(INCS) $(OPT) -std=gnu11 -w
-CXXFLAGS := $(DEFS) $(INCS) $(OPT) -std=gnu++11 -fno-exceptions -fno-threadsafe-statics \
-            -fpermissive -w
+CXXFLAGS := $(DEFS) $(INCS) $(OPT) -std=gnu++11 -fno-exceptions -fno-threadsafe-statics
+# The Arduino core is compiled as the IDE does (warnings off, -fpermissive); our sources with -Wall.
+CORE_CXXFLAGS := $(CXXFLAGS) -fpermissive -w
 APPFLAGS := $(LINE_DEF) -DSOU_ID_DEFAULT='"$(SOU_ID)"' -DCAL_MS=$(CAL_MS)UL -DSOU_BETA=$(BETA) \
-            -DI2C_HZ=$(I2C_HZ)UL -Wall -Wextra -Wno-unused-parameter
+            -DI2C_HZ=$(I2C_HZ)UL -DSOU_MAG_CAL_FILE='"$(abspath $(MAG_CAL))"' -Wall -Wextra -Wno-unused-parameter
 
 CORE_C := $(wildcard $(CORE)/*.c) $(WIRE)/utility/twi.c
 CORE_CXX := $(wildcard $(CORE)/*.cpp) $(WIRE)/Wire.cpp
@@ -75,12 +79,12 @@ $(BUILD)/core/%.c.o: %.c
 	$(CC) $(CFLAGS) -c $< -o $@
 $(BUILD)/core/%.cpp.o: %.cpp
 	@mkdir -p $(dir $@)
-	$(CXX) $(CXXFLAGS) -c $< -o $@
+	$(CXX) $(CORE_CXXFLAGS) -c $< -o $@
 $(BUILD)/core/%.S.o: %.S
 	@mkdir -p $(dir $@)
 	$(CC) $(DEFS) $(INCS) -x assembler-with-cpp -c $< -o $@
 
-$(BUILD)/sou.ino.o: sou/sou.ino sou/madgwick.h sou/souline.h sou/mag_cal.h $(BUILD)/config.txt
+$(BUILD)/sou.ino.o: sou/sou.ino sou/madgwick.h sou/souline.h $(MAG_CAL) $(BUILD)/config.txt
 	$(CXX) $(CXXFLAGS) $(APPFLAGS) -x c++ -include Arduino.h -c $< -o $@
 $(BUILD)/%.cpp.o: sou/%.cpp sou/%.h $(BUILD)/config.txt
 	$(CXX) $(CXXFLAGS) $(APPFLAGS) -c $< -o $@

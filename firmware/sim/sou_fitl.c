@@ -15,13 +15,21 @@
  * noise and a per-sensor gyro bias (which the firmware's start-up calibration has to remove).
  *
  * Options: --pose0 r,p,y  --pose1 r,p,y  --hold S (4)  --turn S (6)  --rate DPS (30)
+ *          --acc-bias0 x,y,z / --acc-bias1 x,y,z (accelerometer bias in g; default 0)
+ *          --tumble S (instead of the turn: S seconds of a figure 8 through every orientation,
+ *                      ending at the pose again; for the magnetometer calibration)
+ *          --mag-dist0 / --mag-dist1 d00,d01,..,d22,ox,oy,oz (magnetometer hard/soft iron in the
+ *                      sensor frame: m = D m_true + O, uT; default none)
  *          --missing K (sensor K does not answer; repeatable)  --no-mag K (its AK8963 is absent)
+ *          --i2c-hz F (bus clock for the hardware estimate below; default 400000)
  *          --speed X (1 = real time, 0 = as fast as possible; default 1)
  *          --duration S (simulated seconds, 0 = until killed)  --quiet
  * stderr: the pty path, then once per simulated second a line
- *   "fitl t=<s> lines=<n> lines_1s=<n> fuse_n=<n> fuse_cyc=<mean> fuse_min=<> fuse_max=<> fmt_cyc=<mean>"
+ *   "fitl t=<s> lines=<n> lines_1s=<n> i2c_s=<s> hw_lines_1s=<n> fuse_n=<n> fuse_cyc=<mean> ..."
  * where fuse_* are the cycles PB5 (D13) is high = one Madgwick update, fmt_* PB4 (D12) = angle
- * conversion + line formatting. SIGTERM/SIGINT print a final line and exit 0.
+ * conversion + line formatting. simavr completes TWI transfers without modelling the bus clock, so
+ * i2c_s is the bus time that second's transfers would take at --i2c-hz, and hw_lines_1s the line
+ * rate estimated for hardware (lines_1s / (1 + i2c_s)). SIGTERM/SIGINT print a final line, exit 0.
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -84,19 +92,43 @@ static double gauss(void) { return sqrt(-2 * log(urand())) * cos(2 * PI * urand(
 static double pose[2][3] = {{20, -10, 30}, {-15, 25, -60}}; /* roll, pitch, yaw (deg) */
 static double hold_s = 4, turn_s = 6, rate_dps = 30;
 static const double gyro_bias_lsb[2][3] = {{15, -9, 6}, {-11, 7, -13}};
+static double acc_bias_g[2][3]; /* --acc-bias K x,y,z */
 static const double mag_earth[3] = {25.0, 0.0, -43.30127}; /* uT, NWU: 50 uT, 60 deg inclination */
 static const uint8_t asa[2][3] = {{0xB0, 0x80, 0x70}, {0x80, 0x80, 0x80}};
 
-static void truth(int k, double t, quat *q, double *rate_rad) {
+static double tumble_s = 0; /* --tumble S: instead of the turn, S seconds through every orientation */
+
+/* The scripted sensor -> NWU orientation of sensor k at time t. */
+static quat orientation(int k, double t) {
+  quat q0 = from_euler_zyx(pose[k][0] * PI / 180, pose[k][1] * PI / 180, pose[k][2] * PI / 180);
   double dt = t - hold_s;
   if (dt < 0) dt = 0;
+  if (tumble_s > 0) {
+    /* A figure 8 in orientation space: 5 yaw turns, 7 pitch swings (+-75 deg) and 4 roll swings
+     * (+-143 deg) over S seconds, back at the pose at the end (all terms are whole periods). */
+    if (dt > tumble_s) dt = tumble_s;
+    double u = 2 * PI * dt / tumble_s;
+    return qmul(q0, from_euler_zyx(2.5 * sin(4 * u), 1.3 * sin(7 * u), 5 * u));
+  }
   if (dt > turn_s) dt = turn_s;
   double psi = rate_dps * dt * PI / 180;
   quat qz = {cos(psi / 2), 0, 0, sin(psi / 2)};
-  quat q0 = from_euler_zyx(pose[k][0] * PI / 180, pose[k][1] * PI / 180, pose[k][2] * PI / 180);
-  *q = qmul(qz, q0);
-  *rate_rad = (t >= hold_s && t < hold_s + turn_s) ? rate_dps * PI / 180 : 0;
+  return qmul(qz, q0);
 }
+
+/* Body rate (rad/s, sensor frame) from q' = 1/2 q (x) w: w = 2 vec(q(t)* (x) q(t+h)) / h. */
+static void body_rate(int k, double t, double w[3]) {
+  const double h = 1e-5;
+  quat d = qmul(qconj(orientation(k, t)), orientation(k, t + h));
+  if (d.w < 0) { d.x = -d.x; d.y = -d.y; d.z = -d.z; }
+  w[0] = 2 * d.x / h;
+  w[1] = 2 * d.y / h;
+  w[2] = 2 * d.z / h;
+}
+
+/* Magnetometer distortion in the sensor frame: m = D m_true + O (--mag-dist K d00,..,d22,ox,oy,oz). */
+static double mag_D[2][9] = {{1, 0, 0, 0, 1, 0, 0, 0, 1}, {1, 0, 0, 0, 1, 0, 0, 0, 1}};
+static double mag_O[2][3];
 
 static int16_t sat16(double v) {
   if (v > 32767) return 32767;
@@ -120,6 +152,10 @@ static int sel = -1;      /* selected device: 0/1 = MPU k, 2/3 = AK8963 of MPU k
 static int reg_phase = 0; /* next written byte is the register pointer */
 static uint8_t *ptr_of(int d) { static uint8_t p[4]; return &p[d]; }
 static unsigned long bus_conflicts = 0;
+/* I2C bus time simavr does not model: bits on the wire at --i2c-hz (9 bits per address/data
+ * byte, plus ~2 bit times per START/STOP). */
+static unsigned long long twi_bits = 0;
+static double i2c_hz = 400000;
 
 static double sim_t(void) { return avr->cycle / F_CPU; }
 
@@ -130,17 +166,16 @@ static void mpu_reset(int k) {
 }
 
 static void mpu_snapshot(int k) {
-  double t = sim_t(), rate;
-  quat q;
-  truth(k, t, &q, &rate);
-  const double up[3] = {0, 0, 1}, w_e[3] = {0, 0, rate};
+  double t = sim_t();
+  quat q = orientation(k, t);
+  const double up[3] = {0, 0, 1};
   double a[3], g[3];
   to_sensor(q, up, a);
-  to_sensor(q, w_e, g);
+  body_rate(k, t, g);
   uint8_t *r = mpu[k].regs;
   int16_t v[7];
   for (int i = 0; i < 3; i++) {
-    v[i] = sat16(a[i] * 8192.0 + 15.0 * gauss());
+    v[i] = sat16((a[i] + acc_bias_g[k][i]) * 8192.0 + 15.0 * gauss());
     v[4 + i] = sat16(g[i] * 180 / PI * 32.8 + gyro_bias_lsb[k][i] + 2.0 * gauss());
   }
   v[3] = 3000;
@@ -157,11 +192,11 @@ static void ak_snapshot(int k) {
   if (mode != 0x06 && mode != 0x02) { m->ak[0x02] = 0; return; }
   if (idx <= m->ak_last_sample) { m->ak[0x02] = 0; return; } /* no new sample: DRDY clear */
   m->ak_last_sample = idx;
-  double rate;
-  quat q;
-  truth(k, idx / 100.0, &q, &rate);
-  double s[3];
-  to_sensor(q, mag_earth, s);
+  quat q = orientation(k, idx / 100.0);
+  double s0[3], s[3];
+  to_sensor(q, mag_earth, s0);
+  for (int i = 0; i < 3; i++)
+    s[i] = mag_D[k][3 * i] * s0[0] + mag_D[k][3 * i + 1] * s0[1] + mag_D[k][3 * i + 2] * s0[2] + mag_O[k][i];
   /* sensor (accel) frame -> AK8963 axes: HX = y, HY = x, HZ = -z */
   double h[3] = {s[1], s[0], -s[2]};
   for (int i = 0; i < 3; i++) {
@@ -222,6 +257,9 @@ static void twi_hook(struct avr_irq_t *irq, uint32_t value, void *param) {
   (void)irq; (void)param;
   avr_twi_msg_irq_t v;
   v.u.v = value;
+  if (v.u.twi.msg & (TWI_COND_START | TWI_COND_STOP)) twi_bits += 2;
+  if (v.u.twi.msg & TWI_COND_START) twi_bits += 9;
+  if (v.u.twi.msg & (TWI_COND_WRITE | TWI_COND_READ)) twi_bits += 9;
   if (v.u.twi.msg & TWI_COND_STOP) sel = -1;
   if (v.u.twi.msg & TWI_COND_START) {
     sel = device_for(v.u.twi.addr >> 1);
@@ -282,10 +320,16 @@ static void probe_hook(struct avr_irq_t *irq, uint32_t value, void *param) {
 static volatile sig_atomic_t stop = 0;
 static void on_signal(int s) { (void)s; stop = 1; }
 
+static unsigned long long twi_bits_at_last = 0;
 static void stats(FILE *f) {
   double t = sim_t();
-  fprintf(f, "fitl t=%.3f lines=%lu lines_1s=%lu fuse_n=%llu fuse_cyc=%.0f fuse_min=%llu fuse_max=%llu fmt_cyc=%.0f dropped=%lu conflicts=%lu\n",
-          t, lines, lines - lines_at_last, (unsigned long long)probes[0].n,
+  unsigned long n1 = lines - lines_at_last;
+  /* Line rate on hardware, estimated: the simulated second plus the bus time simavr skipped. */
+  double bus_s = (twi_bits - twi_bits_at_last) / i2c_hz;
+  double hw_rate = n1 / (1.0 + bus_s);
+  twi_bits_at_last = twi_bits;
+  fprintf(f, "fitl t=%.3f lines=%lu lines_1s=%lu i2c_s=%.4f hw_lines_1s=%.1f fuse_n=%llu fuse_cyc=%.0f fuse_min=%llu fuse_max=%llu fmt_cyc=%.0f dropped=%lu conflicts=%lu\n",
+          t, lines, n1, bus_s, hw_rate, (unsigned long long)probes[0].n,
           probes[0].n ? (double)probes[0].sum / probes[0].n : 0.0, (unsigned long long)probes[0].min,
           (unsigned long long)probes[0].max, probes[1].n ? (double)probes[1].sum / probes[1].n : 0.0,
           bytes_dropped, bus_conflicts);
@@ -322,6 +366,16 @@ int main(int argc, char **argv) {
     else if (!strcmp(a, "--missing")) mpu[atoi(v) & 1].present = 0;
     else if (!strcmp(a, "--no-mag")) mpu[atoi(v) & 1].mag_present = 0;
     else if (!strcmp(a, "--speed")) speed = atof(v);
+    else if (!strcmp(a, "--i2c-hz")) i2c_hz = atof(v);
+    else if (!strcmp(a, "--tumble")) tumble_s = atof(v);
+    else if (!strcmp(a, "--mag-dist0") || !strcmp(a, "--mag-dist1")) {
+      int k = a[10] - '0';
+      double *D = mag_D[k], *O = mag_O[k];
+      if (sscanf(v, "%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf", &D[0], &D[1], &D[2], &D[3], &D[4], &D[5], &D[6],
+                 &D[7], &D[8], &O[0], &O[1], &O[2]) != 12) return 2;
+    }
+    else if (!strcmp(a, "--acc-bias0")) { if (!parse3(v, acc_bias_g[0])) return 2; }
+    else if (!strcmp(a, "--acc-bias1")) { if (!parse3(v, acc_bias_g[1])) return 2; }
     else if (!strcmp(a, "--duration")) duration = atof(v);
     else { fprintf(stderr, "sou_fitl: unknown option %s\n", a); return 2; }
   }

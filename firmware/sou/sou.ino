@@ -8,7 +8,12 @@
 
 #include "madgwick.h"
 #include "souline.h"
+// The magnetometer correction: sou/mag_cal.h, or the file given with `make MAG_CAL=path`.
+#ifdef SOU_MAG_CAL_FILE
+#include SOU_MAG_CAL_FILE
+#else
 #include "mag_cal.h"
+#endif
 
 #ifndef SOU_ID_DEFAULT
 #define SOU_ID_DEFAULT "N0"

@@ -17,10 +17,12 @@
 pub mod clean;
 pub mod error_budget;
 pub mod interp;
+pub mod live;
 pub mod output;
 pub mod pipeline;
 pub mod plot;
 pub mod smooth;
+pub mod stream;
 pub mod summary;
 pub mod synth;
 pub mod tpose;

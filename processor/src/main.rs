@@ -52,6 +52,63 @@ enum Cmd {
         #[arg(long = "dynamic", value_parser = parse_triple)]
         dynamic_err: Option<[f64; 3]>,
     },
+    /// Live: subscribe to raw SOU samples (or another processor's frames), publish relative-rotation
+    /// frames on <output>/pose and <output>/joint/<node>. Chains: smoother → T-pose → anything.
+    Stream {
+        /// Rig whose samples to read (default input mocap/<rig>/sou/*, output mocap/<rig>). Default:
+        /// this host's name.
+        #[arg(long)]
+        rig: Option<String>,
+        /// Key expression(s) to read instead: raw `mocap/<rig>/sou/*` or a processor's `<prefix>/pose`.
+        #[arg(long)]
+        input: Vec<String>,
+        /// Prefix to publish under (`<prefix>/pose`, `<prefix>/joint/<node>`).
+        #[arg(long)]
+        output: Option<String>,
+        /// This processor's name: its control key is <output>/processor/<name>/control.
+        #[arg(long, default_value = "stream")]
+        name: String,
+        /// Body file (JSON); default: the thesis's Table 1.
+        #[arg(long)]
+        body: Option<PathBuf>,
+        /// one-euro:mincutoff=F,beta=B[,dcutoff=D] | quat-gaussian:sigma=S (fixed lag ⌊4S+½⌋ frames) | none.
+        #[arg(long, default_value = "none")]
+        smooth: SmoothSpec,
+        /// Frames per second.
+        #[arg(long, default_value_t = 60.0)]
+        rate: f64,
+        /// Frames are made this far behind the newest sample (ms), so every SOU's samples bracket them.
+        #[arg(long, default_value_t = 60.0)]
+        delay_ms: f64,
+        /// Calibrate on the T-pose over the first S seconds (also on command: `tpose [S]`).
+        #[arg(long)]
+        tpose_seconds: Option<f64>,
+        /// Do not publish the per-node <output>/joint/<node> samples.
+        #[arg(long)]
+        no_joints: bool,
+        #[command(flatten)]
+        zenoh: mocap_node::ZenohArgs,
+    },
+    /// Madgwick fusion over a raw 9-axis log (columns gyr_x..z rad/s, acc_x..z, mag_x..z) → qw,qx,qy,qz (NWU).
+    Fuse {
+        /// `.csv` or `.csv.gz` with a header naming the columns (extra columns ignored).
+        input: PathBuf,
+        /// Output CSV (`qw,qx,qy,qz` per input row).
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Sample rate of the log, Hz (dt = 1/rate).
+        #[arg(long)]
+        rate: f64,
+        /// Filter gain β.
+        #[arg(long, default_value_t = 0.1)]
+        beta: f64,
+        /// Reproduce x-io's MadgwickAHRS.c (the Arduino library), quirks included, in f32.
+        #[arg(long)]
+        xio: bool,
+        /// IMU only (gyro + accelerometer; the magnetometer only for the initial heading).
+        #[arg(long)]
+        imu: bool,
+    },
     /// SVG plots: raw vs processed per node and axis, amplitude spectra, per-SOU rates.
     Plot {
         #[command(flatten)]
@@ -261,6 +318,49 @@ fn run(cli: Cli) -> Result<()> {
                 f.flush()?;
             }
             bar.finish();
+        }
+        Cmd::Stream { rig, input, output, name, body: bp, smooth, rate, delay_ms, tpose_seconds, no_joints, zenoh } => {
+            let b = body(&bp)?;
+            let rig = rig.unwrap_or_else(|| mocap_wire::keys::sanitize_chunk(&mocap_node::host_name()));
+            mocap_wire::keys::check_chunk("--rig", &rig).map_err(anyhow::Error::msg)?;
+            mocap_wire::keys::check_chunk("--name", &name).map_err(anyhow::Error::msg)?;
+            anyhow::ensure!(rate.is_finite() && rate > 0.0, "--rate {rate}: must be a positive number of frames per second");
+            anyhow::ensure!(delay_ms.is_finite() && delay_ms >= 0.0, "--delay-ms {delay_ms}: must be ≥ 0");
+            let smooth = mocap_process::stream::LiveSmooth::from_spec(&smooth).map_err(anyhow::Error::msg)?;
+            let settings = mocap_process::stream::StreamSettings {
+                rate,
+                delay_us: (delay_ms * 1000.0) as u64,
+                tpose_leading_s: tpose_seconds,
+                smooth,
+            };
+            let epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0);
+            let streamer = mocap_process::stream::Streamer::new(b, settings, epoch);
+            let config = mocap_process::live::LiveConfig {
+                input: if input.is_empty() { vec![mocap_wire::keys::sou_all(&rig)] } else { input },
+                output: output.unwrap_or_else(|| mocap_wire::keys::rig_prefix(&rig)),
+                name,
+                joints: !no_joints,
+            };
+            mocap_node::init_tracing();
+            let rt = tokio::runtime::Runtime::new()?;
+            rt.block_on(async {
+                let shutdown = mocap_node::shutdown_token()?;
+                let session = zenoh.open().await?;
+                let r = mocap_process::live::run(config, streamer, session.clone(), shutdown).await;
+                let _ = session.close().await;
+                r
+            })?;
+        }
+        Cmd::Fuse { input, output: out, rate, beta, xio, imu } => {
+            anyhow::ensure!(rate.is_finite() && rate > 0.0, "--rate {rate}: must be a positive number of Hz");
+            anyhow::ensure!(beta.is_finite() && beta >= 0.0, "--beta {beta}: must be ≥ 0");
+            let mut opts = mocap_fusion::FuseOptions::new(rate, beta).imu_only(imu);
+            if xio {
+                opts = opts.xio();
+            }
+            let q = mocap_fusion::fuse_file(&input, &opts).map_err(|e| anyhow::anyhow!("{e}"))?;
+            mocap_fusion::write_quaternions_file(&out, &q).map_err(|e| anyhow::anyhow!("{e}"))?;
+            eprintln!("mocap-process: fused {} rows into {}", q.len(), out.display());
         }
         Cmd::ErrorBudget { body: bp, static_err, dynamic_err } => {
             let b = body(&bp)?;

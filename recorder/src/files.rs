@@ -23,7 +23,8 @@ use mocap_wire::{decode, Orientation, SouSample};
 pub const FLUSH_EVERY: Duration = Duration::from_millis(250);
 pub const MCAP_FILE: &str = "samples.mcap";
 pub const META_FILE: &str = "session.json";
-pub const CSV_HEADER: &str = "t_ms,SOU,yaw1,pitch1,roll1,yaw2,pitch2,roll2";
+/// The Table 4 header, as the processor reads it.
+pub const CSV_HEADER: &str = mocap_process::clean::HEADER;
 const SCHEMA_NAME: &str = "mocap_wire::SouSample";
 const SCHEMA_DOC: &[u8] = b"postcard, format 1; field by field in docs/wire.md";
 

@@ -15,7 +15,6 @@
 pub mod account;
 pub mod files;
 pub mod meta;
-pub mod summary;
 pub mod verify;
 
 use std::collections::BTreeMap;
@@ -668,13 +667,21 @@ async fn stop(state: &Shared, config: &RecorderConfig, session: &zenoh::Session)
     let mut summary = String::new();
     if a.meta.status == "stopped" {
         match files::read_log(&a.dir.join(files::MCAP_FILE)) {
-            Ok(log) => {
-                if let Err(e) = files::rewrite_csvs(&a.dir, &log.samples) {
-                    a.meta.status = format!("failed: {e:#}");
+            Ok(log) => match files::rewrite_csvs(&a.dir, &log.samples) {
+                Ok(names) => {
+                    // The thesis's data summary, computed by the processor from the CSV it reads.
+                    for name in &names {
+                        if names.len() > 1 {
+                            summary.push_str(&format!("{name}:\n"));
+                        }
+                        match mocap_process::clean_path(&a.dir.join(name), &mocap_process::CleanOptions::default()) {
+                            Ok(c) => summary.push_str(&mocap_process::summary::summarize(&c).to_string()),
+                            Err(e) => summary.push_str(&format!("(no summary: {e})\n")),
+                        }
+                    }
                 }
-                let rows: Vec<(String, u64)> = log.samples.iter().map(|(_, s)| (s.sou.clone(), s.t_ms())).collect();
-                summary = summary::thesis_summary(&rows);
-            }
+                Err(e) => a.meta.status = format!("failed: {e:#}"),
+            },
             Err(e) => a.meta.status = format!("failed: {e:#}"),
         }
     }

@@ -71,14 +71,35 @@ pub fn recorder_control(rig: &str, name: &str) -> String {
     format!("{ROOT}/{rig}/recorder/{name}/control")
 }
 
-/// `mocap/<rig>/joint/<node>` — one node's relative rotation, from the processor.
-pub fn joint(rig: &str, node: &str) -> String {
-    format!("{ROOT}/{rig}/joint/{node}")
+/// `mocap/<rig>`: the prefix under which a rig's processed streams live by default.
+pub fn rig_prefix(rig: &str) -> String {
+    format!("{ROOT}/{rig}")
 }
 
-/// `mocap/<rig>/pose` — a whole-body frame, from the processor.
+/// `mocap/<rig>/joint/<node>` — postcard [`crate::JointSample`], one node's relative rotation.
+pub fn joint(rig: &str, node: &str) -> String {
+    joint_under(&rig_prefix(rig), node)
+}
+
+/// `mocap/<rig>/pose` — postcard [`crate::PoseFrame`], a whole-body frame from the processor.
 pub fn pose(rig: &str) -> String {
-    format!("{ROOT}/{rig}/pose")
+    pose_under(&rig_prefix(rig))
+}
+
+/// `<prefix>/joint/<node>`: a processor publishing under `--output <prefix>` (for chaining).
+pub fn joint_under(prefix: &str, node: &str) -> String {
+    format!("{prefix}/joint/{node}")
+}
+
+/// `<prefix>/pose`.
+pub fn pose_under(prefix: &str) -> String {
+    format!("{prefix}/pose")
+}
+
+/// `<prefix>/processor/<name>/control` — a stream processor's control queryable (`tpose [S]`,
+/// `status`); replies JSON.
+pub fn processor_control(prefix: &str, name: &str) -> String {
+    format!("{prefix}/processor/{name}/control")
 }
 
 /// The SOU id at the end of a `mocap/<rig>/sou/<SOU>` key.

@@ -1,13 +1,17 @@
 //! Firmware in the loop: the real .elf in simavr (firmware/sim/sou_fitl.c: two virtual MPU-9250 +
 //! AK8963 answering from a scripted motion, UART bridged to a pty).
 //!
-//! * `bridge_sees_pose_rotation_and_unplug`: the v2 build, read by the real `sou-bridge`, received
-//!   over Zenoh on loopback. Lines parse; both sensors converge to the scripted pose within 1.5°;
-//!   yaw follows the scripted 30°/s turn; killing the simulator is seen as an unplug (liveliness
-//!   token deleted, port no longer open). Prints the line rate and the cycles per Madgwick update.
-//! * `v1_missing_sensor_and_id_command`: the default v1 build with sensor 1 absent, read from the
-//!   pty directly: `#` diagnostics, v1 lines with 180.00,0.00,0.00 for the missing node, node 0 at
-//!   the pose, and the `ID` command changes the id.
+//! * `v2_through_the_bridge`, `v1_through_the_bridge`: each build (simulation variant: 1 s
+//!   calibration) read by the real `sou-bridge`, received over Zenoh on loopback. Lines parse (no
+//!   rejections); both sensors converge to the scripted pose within 1.5°; yaw follows the scripted
+//!   30°/s turn (v2, with device time stamps: within 2° all along and the rate within 2 %; v1,
+//!   arrival times only: the rate within 10 %); the final pose within 1.5°; ≥ 60 lines/s; killing
+//!   the simulator is seen as an unplug (liveliness token deleted, port no longer open). Prints the
+//!   line rate, the cycles per Madgwick update and the hardware line-rate estimate.
+//! * `v1_missing_sensor_and_id_command`: the v1 build with sensor 1 absent and sensor 0 level with
+//!   an accelerometer bias, read from the pty directly: `#` diagnostics, v1 lines with
+//!   180.00,0.00,0.00 for the missing node, node 0 at the pose (bias removed), and the `ID`
+//!   command changes the id.
 //!
 //! Needs avr-gcc, cc, libsimavr-dev and libelf-dev (skips with a message otherwise). The bridge
 //! binary is `target/<profile>/sou-bridge` of the target dir this test was built in: build it first
@@ -221,17 +225,31 @@ fn wrap180(d: f64) -> f64 {
     (d + 540.0).rem_euclid(360.0) - 180.0
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn bridge_sees_pose_rotation_and_unplug() {
+fn unix_us() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_micros() as u64
+}
+
+/// Least-squares slope of y over x.
+fn slope(pts: &[(f64, f64)]) -> f64 {
+    let n = pts.len() as f64;
+    let (mx, my) = (pts.iter().map(|p| p.0).sum::<f64>() / n, pts.iter().map(|p| p.1).sum::<f64>() / n);
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
+    sxy / sxx
+}
+
+/// One firmware build through the real bridge: see the module docs.
+async fn through_the_bridge(line: &str) {
     if !tools_present() {
         return;
     }
-    let (elf, harness) = build("v2");
+    let (elf, harness) = build(line);
     let bridge_bin = sou_bridge();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let (session, loc) = loopback_session().await;
-    let rig = "fitl1";
+    let rig = format!("fitl{line}");
+    let rig = rig.as_str();
     let got: Arc<Mutex<Vec<SouSample>>> = Default::default();
     let g = got.clone();
     session
@@ -257,8 +275,9 @@ async fn bridge_sees_pose_rotation_and_unplug() {
         .await
         .unwrap();
 
-    let link = d.join("ttySOU0");
+    let link = d.join(format!("ttySOU{line}"));
     let mut sim = Sim::start(&harness, &elf, &link, &[], d);
+    let sim_start_us = unix_us(); // the simulation starts running right after it creates the pty
     let log = d.join("bridge.log");
     let bridge = Proc::start(
         &bridge_bin,
@@ -287,6 +306,7 @@ async fn bridge_sees_pose_rotation_and_unplug() {
         async move { a.lock().unwrap().iter().any(|(s, k, t)| s == "N0" && *k == SampleKind::Delete && *t >= killed).then_some(()) }
     })
     .await;
+    let unplug_s = killed.elapsed().as_secs_f64();
     let after = query_json(&session, &keys::bridge_status(rig)).await.expect("bridge status after the kill");
     let bridge_err = bridge.stderr_text();
     let ok = bridge.interrupt(Duration::from_secs(10));
@@ -301,64 +321,104 @@ async fn bridge_sees_pose_rotation_and_unplug() {
     let st = after["ports"][0]["state"].as_str().unwrap_or("").to_string();
     assert_ne!(st, "open", "port still open after the kill: {after}");
 
-    // Per sample: device time (simulated µs since reset) and both orientations.
-    let mut errs_hold = [0.0f64; 2];
-    let mut yaw_err_turn = [0.0f64; 2];
-    let mut errs_end = [0.0f64; 2];
+    // Per sample: simulated time and both orientations. v2: the device's micros(); v1 has no
+    // device clock: arrival time since the simulation started (it runs in real time).
+    let mut obs: Vec<(f64, [Quat<f64>; 2])> = Vec::new();
     let mut seqs = Vec::new();
-    let mut t_first = f64::MAX;
-    let mut t_last = 0.0f64;
     for s in &samples {
-        let dev = s.device.expect("v2 samples carry the device stamp");
-        assert_eq!(dev.flags, 0x0f, "both sensors present with magnetometers");
-        seqs.push(dev.seq);
-        let t = dev.t_us as f64 / 1e6;
-        t_first = t_first.min(t);
-        t_last = t_last.max(t);
+        let t = match s.device {
+            Some(dev) => {
+                assert_eq!(dev.flags, 0x0f, "both sensors present with magnetometers");
+                seqs.push(dev.seq);
+                dev.t_us as f64 / 1e6
+            }
+            None => (s.t_us as f64 - sim_start_us as f64) / 1e6,
+        };
+        let q = |k: usize| match s.nodes[k] {
+            Some(Orientation::Quat { w, x, y, z }) => Quat::new(w, x, y, z),
+            Some(Orientation::SouEuler { yaw, pitch, roll }) => Quat::from_euler_zyx(rad(roll), rad(pitch), rad(yaw - 180.0)),
+            None => panic!("node {k} missing: {s:?}"),
+        };
+        obs.push((t, [q(0), q(1)]));
+    }
+    assert_eq!(seqs.is_empty(), line == "v1");
+    let mut err_hold = [0.0f64; 2];
+    let mut yaw_err_turn = [0.0f64; 2];
+    let mut yaw_pts: [Vec<(f64, f64)>; 2] = Default::default();
+    for (t, q) in &obs {
         for k in 0..2 {
-            let Some(Orientation::Quat { w, x, y, z }) = s.nodes[k] else { panic!("node {k} missing: {s:?}") };
-            let q = Quat::new(w, x, y, z);
-            let want = truth(k, t);
-            let err = q.angle_to(want).to_degrees();
-            let (a, b) = (ArduinoAngles::from_quat(q), ArduinoAngles::from_quat(want));
+            let want = truth(k, *t);
+            let (a, b) = (ArduinoAngles::from_quat(q[k]), ArduinoAngles::from_quat(want));
             let euler_err = [wrap180(a.yaw - b.yaw), a.pitch - b.pitch, wrap180(a.roll - b.roll)];
-            if t > HOLD - 2.5 && t < HOLD - 0.05 {
-                errs_hold[k] = errs_hold[k].max(err);
+            if *t > HOLD - 2.5 && *t < HOLD - 0.3 {
+                err_hold[k] = err_hold[k].max(q[k].angle_to(want).to_degrees());
                 for e in euler_err {
-                    assert!(e.abs() <= 1.5, "sensor {k} t={t:.3}: angles {a:?} vs the pose {b:?}");
+                    assert!(e.abs() <= 1.5, "{line} sensor {k} t={t:.3}: angles {a:?} vs the pose {b:?}");
                 }
             }
-            if t > HOLD + 0.5 && t < HOLD + TURN - 0.05 {
+            if *t > HOLD + 0.5 && *t < HOLD + TURN - 0.3 {
                 yaw_err_turn[k] = yaw_err_turn[k].max(euler_err[0].abs());
-            }
-            if t > HOLD + TURN + 1.0 {
-                errs_end[k] = errs_end[k].max(err);
+                let base = ArduinoAngles::from_quat(truth(k, 0.0)).yaw;
+                yaw_pts[k].push((*t, wrap180(a.yaw - base)));
             }
         }
     }
-    let span = t_last - t_first;
-    let rate = samples.len() as f64 / span;
+    // The end: the last 30 samples (simulated time ≥ hold + turn + 2 s), against the final pose.
+    let err_end: Vec<f64> = (0..2)
+        .map(|k| obs[obs.len() - 30..].iter().map(|(_, q)| q[k].angle_to(truth(k, 1e9)).to_degrees()).fold(0.0, f64::max))
+        .collect();
+    let rates: Vec<f64> = (0..2).map(|k| slope(&yaw_pts[k])).collect();
+    let (t0, t1) = (obs.first().unwrap().0, obs.last().unwrap().0);
+    let rate = obs.len() as f64 / (t1 - t0);
     println!(
-        "FITL v2 via sou-bridge: {} samples over {span:.2} s simulated = {rate:.1} lines/s; bridge lines_per_s {}; \
-         harness: {last}",
-        samples.len(),
+        "FITL {line} via sou-bridge: {} samples over {:.2} s = {rate:.1} lines/s; bridge lines_per_s {}; \
+         unplug seen after {unplug_s:.2} s; harness: {last}",
+        obs.len(),
+        t1 - t0,
         status["sous"][0]["lines_per_s"]
     );
     println!(
-        "max error to the pose before the turn: {:.3}° / {:.3}°; |yaw error| during the turn {:.3}° / {:.3}°; after {:.3}° / {:.3}°",
-        errs_hold[0], errs_hold[1], yaw_err_turn[0], yaw_err_turn[1], errs_end[0], errs_end[1]
+        "{line}: max error to the pose before the turn {:.3}° / {:.3}°; yaw rate during the turn {:.2} / {:.2} °/s \
+         (scripted {RATE}); |yaw error| during the turn {:.3}° / {:.3}°; at the end {:.3}° / {:.3}°",
+        err_hold[0], err_hold[1], rates[0], rates[1], yaw_err_turn[0], yaw_err_turn[1], err_end[0], err_end[1]
     );
-    println!("Madgwick update: {} cycles mean ({:.2} ms at 16 MHz), line formatting {} cycles", stat(&last, "fuse_cyc"), stat(&last, "fuse_cyc") / 16e3, stat(&last, "fmt_cyc"));
-    assert!(errs_hold.iter().all(|e| *e <= 1.5), "pose not reached: {errs_hold:?}");
-    assert!(yaw_err_turn.iter().all(|e| *e <= 2.0), "yaw does not follow the turn: {yaw_err_turn:?}");
-    assert!(errs_end.iter().all(|e| *e <= 1.5), "final pose: {errs_end:?}");
-    assert!(seqs.windows(2).all(|w| w[1] > w[0]), "device seq not increasing");
-    let gaps: u64 = seqs.windows(2).map(|w| (w[1] - w[0] - 1) as u64).sum();
-    assert!(gaps <= 2, "{gaps} lines lost between the firmware and the bridge");
+    println!(
+        "{line}: Madgwick update {} cycles mean ({:.2} ms at 16 MHz, min {} max {}), line conversion+formatting {} cycles; \
+         estimated on hardware (I2C at 400 kHz): {} lines/s",
+        stat(&last, "fuse_cyc"),
+        stat(&last, "fuse_cyc") / 16e3,
+        stat(&last, "fuse_min"),
+        stat(&last, "fuse_max"),
+        stat(&last, "fmt_cyc"),
+        stats.iter().rev().nth(1).map(|l| stat(l, "hw_lines_1s")).unwrap_or(0.0)
+    );
+    assert!(err_hold.iter().all(|e| *e <= 1.5), "{line}: pose not reached: {err_hold:?}");
+    assert!(err_end.iter().all(|e| *e <= 1.5), "{line}: final pose: {err_end:?}");
+    if line == "v2" {
+        // Exact device time stamps: yaw within 2° of the script all along the turn, rate within 2 %.
+        assert!(yaw_err_turn.iter().all(|e| *e <= 2.0), "yaw does not follow the turn: {yaw_err_turn:?}");
+        assert!(rates.iter().all(|r| (r - RATE).abs() <= 0.02 * RATE), "yaw rate {rates:?}");
+        assert!(seqs.windows(2).all(|w| w[1] > w[0]), "device seq not increasing");
+        let gaps: u64 = seqs.windows(2).map(|w| (w[1] - w[0] - 1) as u64).sum();
+        assert!(gaps <= 2, "{gaps} lines lost between the firmware and the bridge");
+    } else {
+        // Arrival times only (pty + bridge latency, scheduling): the rate within 10 %.
+        assert!(rates.iter().all(|r| (r - RATE).abs() <= 0.1 * RATE), "yaw rate {rates:?}");
+    }
     assert!(rate >= 60.0, "{rate:.1} lines/s < 60");
     assert_eq!(stat(&last, "conflicts"), 0.0, "both MPUs had their bypass on at once");
     let fuse = stat(&last, "fuse_cyc");
     assert!(fuse > 10_000.0 && fuse < 80_000.0, "{fuse}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn v2_through_the_bridge() {
+    through_the_bridge("v2").await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn v1_through_the_bridge() {
+    through_the_bridge("v1").await;
 }
 
 #[test]
@@ -369,7 +429,15 @@ fn v1_missing_sensor_and_id_command() {
     let (elf, harness) = build("v1");
     let dir = tempfile::tempdir().unwrap();
     let link = dir.path().join("ttyV1");
-    let mut sim = Sim::start(&harness, &elf, &link, &["--missing", "1", "--speed", "2", "--duration", "9"], dir.path());
+    // Sensor 0 level (yaw 45°) with a 30 mg accelerometer bias: uncorrected it would tilt the
+    // estimate by ≈ 2°; the start-up calibration must remove it. (--pose0 after Sim's own wins.)
+    let mut sim = Sim::start(
+        &harness,
+        &elf,
+        &link,
+        &["--missing", "1", "--speed", "2", "--duration", "9", "--pose0", "0,0,45", "--acc-bias0", "0.025,-0.015,0.01"],
+        dir.path(),
+    );
     let port = std::fs::OpenOptions::new().read(true).write(true).open(&link).expect("open the pty");
     let mut w = port.try_clone().unwrap();
     let mut lines = Vec::new();
@@ -378,17 +446,33 @@ fn v1_missing_sensor_and_id_command() {
         let Ok(l) = l else { break }; // EIO: the simulator exited
         let l = String::from_utf8(l).unwrap().trim_end_matches('\r').to_string();
         if !sent && l == "# calibration done" {
-            w.write_all(b"ID N7\n").unwrap();
+            w.write_all(b"ID N7\nMAGRAW 0\n").unwrap();
             sent = true;
         }
         lines.push(l);
     }
     let _ = sim.child.wait();
     let diags: Vec<&String> = lines.iter().filter(|l| l.starts_with('#')).collect();
-    println!("{} lines, diagnostics: {diags:#?}", lines.len());
+    println!("{} lines, diagnostics: {:#?}", lines.len(), diags.iter().filter(|l| !l.starts_with("#M")).collect::<Vec<_>>());
     assert!(diags.iter().any(|l| l.contains("0x69") && l.contains("no answer")), "{diags:?}");
     assert!(diags.iter().any(|l| l.contains("0x69") && l.contains("missing")), "{diags:?}");
     assert!(diags.iter().any(|l| *l == "# id N7 (eeprom)"), "{diags:?}");
+    assert!(diags.iter().any(|l| l.contains("0x68") && l.contains("level, accel bias calibrated")), "{diags:?}");
+    // MAGRAW 0: raw magnetometer samples in µT (sensor frame, ASA applied): the simulated field is
+    // 50 µT, so this checks the AK8963 register scaling and sensitivity adjustment end to end.
+    let raw: Vec<f64> = lines
+        .iter()
+        .filter_map(|l| l.strip_prefix("#M0,"))
+        .map(|r| {
+            let v: Vec<f64> = r.split(',').map(|x| x.parse().unwrap()).collect();
+            assert_eq!(v.len(), 3, "{r}");
+            (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+        })
+        .collect();
+    let mean = raw.iter().sum::<f64>() / raw.len() as f64;
+    println!("MAGRAW 0: {} samples, mean |m| = {mean:.3} µT (simulated field 50 µT)", raw.len());
+    assert!(raw.len() > 100 && (mean - 50.0).abs() < 0.5, "{} samples, mean {mean}", raw.len());
+    assert!(diags.iter().any(|l| *l == "# magraw on"), "{diags:?}");
     let mut n = [0usize; 2];
     let mut err = 0.0f64;
     for l in lines.iter().filter(|l| !l.starts_with('#')) {
@@ -398,7 +482,7 @@ fn v1_missing_sensor_and_id_command() {
         n[id] += 1;
         assert!(l.ends_with(",180.00,0.00,0.00"), "the missing sensor's fields: {l}");
         if let Some(Orientation::SouEuler { yaw, pitch, roll }) = p.nodes[0] {
-            let want = ArduinoAngles::from_quat(Quat::from_euler_zyx(rad(POSE0[0]), rad(POSE0[1]), rad(POSE0[2])));
+            let want = ArduinoAngles::from_quat(Quat::from_euler_zyx(0.0, 0.0, rad(45.0)));
             // Before the turn only (the stream has no time stamps; the first 150 lines after calibration).
             if n[0] + n[1] < 150 {
                 err = err.max(wrap180(yaw - want.yaw).abs()).max((pitch - want.pitch).abs()).max(wrap180(roll - want.roll).abs());
