@@ -1,18 +1,61 @@
 #!/usr/bin/env bash
-# Installs what the test suite needs beyond a Rust toolchain (Debian/Ubuntu, as root).
-# Every test that needs one of these skips with a message when it is missing.
+# Installs what the test suite needs beyond a Rust toolchain (Debian/Ubuntu; apt parts need root).
+# Every test that needs one of these skips with a message when it is missing, so a user's machine
+# without root still runs the rest. Prints the environment to export (MOCAP_BPY_PYTHON, AHRS_PYTHON).
+#
+#   deploy/install-test-deps.sh [--env-file FILE]
+#
+# Python venvs go to $MOCAP_VENV_DIR (default /var/tmp/open-mocap-venvs), outside the clone, so a
+# machine that keeps them reuses them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-need_apt=()
-for pkg in iproute2 nftables; do
-  dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
+env_file=""
+[ "${1:-}" = "--env-file" ] && env_file="$2"
+
+apt_pkgs=(
+  iproute2 nftables          # recorder: network namespaces with injected loss
+  openssl                    # secure Zenoh profile: CA and node certificates
+  gcc-avr avr-libc arduino-core-avr binutils-avr   # firmware build
+  simavr libsimavr-dev libelf-dev pkg-config       # firmware in the loop
+  g++ make                   # firmware host tests
+)
+missing=()
+for p in "${apt_pkgs[@]}"; do
+  dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
 done
-if [ "${#need_apt[@]}" -gt 0 ]; then
+if [ "${#missing[@]}" -gt 0 ]; then
   if [ "$(id -u)" -ne 0 ]; then
-    echo "not root: cannot install ${need_apt[*]}; the tests that need them will skip" >&2
+    echo "install-test-deps: not root, cannot apt-get install ${missing[*]}; those tests will skip" >&2
   else
+    echo "install-test-deps: apt-get install ${missing[*]}"
     apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${need_apt[@]}"
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
   fi
 fi
+
+venvs="${MOCAP_VENV_DIR:-/var/tmp/open-mocap-venvs}"
+mkdir -p "$venvs"
+py="${PYTHON:-python3}"
+
+# Headless Blender as a Python module, plus Zenoh's Python binding for the live add-on.
+bpy_venv="$venvs/bpy"
+if ! "$bpy_venv/bin/python" -c "import bpy, zenoh" >/dev/null 2>&1; then
+  echo "install-test-deps: bpy==4.5.17 and eclipse-zenoh==1.10.2 into $bpy_venv (~950 MB)"
+  "$py" -m venv "$bpy_venv"
+  "$bpy_venv/bin/pip" install -q --disable-pip-version-check bpy==4.5.17 eclipse-zenoh==1.10.2
+fi
+
+# Reference implementations the tests compare against.
+ref_venv="$venvs/ref"
+if ! "$ref_venv/bin/python" -c "import ahrs, numpy, scipy" >/dev/null 2>&1; then
+  echo "install-test-deps: ahrs==0.4.0, numpy, scipy into $ref_venv"
+  "$py" -m venv "$ref_venv"
+  "$ref_venv/bin/pip" install -q --disable-pip-version-check ahrs==0.4.0 numpy scipy
+fi
+
+env_lines="export MOCAP_BPY_PYTHON=$bpy_venv/bin/python
+export AHRS_PYTHON=$ref_venv/bin/python"
+echo "$env_lines"
+[ -n "$env_file" ] && echo "$env_lines" > "$env_file"
+exit 0

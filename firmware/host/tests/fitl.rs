@@ -136,13 +136,44 @@ static BUILD_LOCK: Mutex<()> = Mutex::new(());
 
 /// Builds the simulation firmware (`SIM=1`, short calibration) and the harness; returns (elf, harness).
 fn build(line: &str) -> (PathBuf, PathBuf) {
+    build_with(line, None)
+}
+
+/// [`build`] with another magnetometer header (`make MAG_CAL=…`).
+fn build_with(line: &str, mag_cal: Option<&Path>) -> (PathBuf, PathBuf) {
     let _g = BUILD_LOCK.lock().unwrap();
     let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
-    let b = tmp.join(format!("fitl-{line}"));
+    let b = tmp.join(format!("fitl-{line}{}", if mag_cal.is_some() { "-magcal" } else { "" }));
     let harness = tmp.join("sou_fitl");
-    make(&["SIM=1", &format!("LINE={line}"), &format!("BUILD={}", b.display())]);
+    let mut args = vec!["SIM=1".to_string(), format!("LINE={line}"), format!("BUILD={}", b.display())];
+    if let Some(m) = mag_cal {
+        args.push(format!("MAG_CAL={}", m.display()));
+    }
+    make(&args.iter().map(String::as_str).collect::<Vec<_>>());
     make(&["sim", &format!("SIMBIN={}", harness.display())]);
     (b.join("sou.elf"), harness)
+}
+
+/// Runs the harness with `args` until it exits (give it `--duration`), reading the pty directly;
+/// `after_cal` is written to the unit once it prints `# calibration done`. Returns every line.
+fn run_direct(harness: &Path, elf: &Path, args: &[&str], after_cal: &[u8], dir: &Path, name: &str) -> (Vec<String>, Vec<String>) {
+    let link = dir.join(name);
+    let mut sim = Sim::start(harness, elf, &link, args, dir);
+    let port = std::fs::OpenOptions::new().read(true).write(true).open(&link).expect("open the pty");
+    let mut w = port.try_clone().unwrap();
+    let mut lines = Vec::new();
+    let mut sent = false;
+    for l in BufReader::new(port).split(b'\n') {
+        let Ok(l) = l else { break }; // EIO: the simulator exited
+        let l = String::from_utf8(l).unwrap().trim_end_matches('\r').to_string();
+        if !sent && l == "# calibration done" {
+            w.write_all(after_cal).unwrap();
+            sent = true;
+        }
+        lines.push(l);
+    }
+    let _ = sim.child.wait();
+    (lines, sim.stats())
 }
 
 fn sou_bridge() -> PathBuf {
@@ -428,30 +459,16 @@ fn v1_missing_sensor_and_id_command() {
     }
     let (elf, harness) = build("v1");
     let dir = tempfile::tempdir().unwrap();
-    let link = dir.path().join("ttyV1");
     // Sensor 0 level (yaw 45°) with a 30 mg accelerometer bias: uncorrected it would tilt the
     // estimate by ≈ 2°; the start-up calibration must remove it. (--pose0 after Sim's own wins.)
-    let mut sim = Sim::start(
+    let (lines, stats) = run_direct(
         &harness,
         &elf,
-        &link,
         &["--missing", "1", "--speed", "2", "--duration", "9", "--pose0", "0,0,45", "--acc-bias0", "0.025,-0.015,0.01"],
+        b"ID N7\nMAGRAW 0\n",
         dir.path(),
+        "ttyV1",
     );
-    let port = std::fs::OpenOptions::new().read(true).write(true).open(&link).expect("open the pty");
-    let mut w = port.try_clone().unwrap();
-    let mut lines = Vec::new();
-    let mut sent = false;
-    for l in BufReader::new(port).split(b'\n') {
-        let Ok(l) = l else { break }; // EIO: the simulator exited
-        let l = String::from_utf8(l).unwrap().trim_end_matches('\r').to_string();
-        if !sent && l == "# calibration done" {
-            w.write_all(b"ID N7\nMAGRAW 0\n").unwrap();
-            sent = true;
-        }
-        lines.push(l);
-    }
-    let _ = sim.child.wait();
     let diags: Vec<&String> = lines.iter().filter(|l| l.starts_with('#')).collect();
     println!("{} lines, diagnostics: {:#?}", lines.len(), diags.iter().filter(|l| !l.starts_with("#M")).collect::<Vec<_>>());
     assert!(diags.iter().any(|l| l.contains("0x69") && l.contains("no answer")), "{diags:?}");
@@ -492,6 +509,70 @@ fn v1_missing_sensor_and_id_command() {
     println!("v1: {} lines as N0, {} as N7; max angle error before the turn {err:.3}°", n[0], n[1]);
     assert!(n[0] >= 1 && n[1] > 100, "{n:?}");
     assert!(err <= 1.5, "{err}");
-    let last = sim.stats().last().cloned().unwrap();
-    println!("harness: {last}");
+    println!("harness: {}", stats.last().unwrap());
+}
+
+/// MagMaster's job, end to end: a distorted magnetometer (hard + soft iron) in the simulator, the
+/// firmware's `MAGRAW 0` output during a figure 8, `mocap_magcal::fit_file`, the generated header
+/// built into the firmware, and the pose is right again (it is wrong with the identity header).
+#[test]
+fn magnetometer_calibration_end_to_end() {
+    if !tools_present() {
+        return;
+    }
+    let dist = "1.15,0.08,-0.05,0.08,0.88,0.10,-0.05,0.10,1.02,18,-22,9";
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (elf, harness) = build("v1");
+    let (lines, _) = run_direct(
+        &harness,
+        &elf,
+        &["--missing", "1", "--speed", "0", "--hold", "2", "--tumble", "40", "--duration", "43", "--mag-dist0", dist],
+        b"MAGRAW 0\n",
+        d,
+        "ttyM1",
+    );
+    let mut csv = String::from("mag_x,mag_y,mag_z\n");
+    let mut n = 0;
+    for r in lines.iter().filter_map(|l| l.strip_prefix("#M0,")) {
+        csv.push_str(r);
+        csv.push('\n');
+        n += 1;
+    }
+    assert!(n > 1000, "{n} raw magnetometer samples");
+    let raw = d.join("raw0.csv");
+    std::fs::write(&raw, csv).unwrap();
+    let cal = mocap_magcal::fit_file(&raw).unwrap();
+    println!(
+        "magcal on {n} firmware samples: offset {:.2?} µT, field {:.2} µT, magnitude spread (std/mean) {:.2} % raw -> {:.3} %",
+        cal.offset,
+        cal.field,
+        cal.raw_rel_std * 100.0,
+        cal.spread_rel_std * 100.0
+    );
+    assert!(cal.raw_rel_std > 0.05 && cal.spread_rel_std <= 0.01, "{cal:?}");
+    let header = d.join("mag_cal.h");
+    std::fs::write(&header, mocap_magcal::c_header([&cal, &mocap_magcal::MagCal::identity()])).unwrap();
+    let (elf_cal, _) = build_with("v1", Some(&header));
+
+    // A constant pose with the same distortion: heading error with and without the correction.
+    let pose = Quat::from_euler_zyx(rad(POSE0[0]), rad(POSE0[1]), rad(POSE0[2]));
+    let err = |elf: &Path, name: &str| -> f64 {
+        let (lines, _) = run_direct(&harness, elf, &["--missing", "1", "--speed", "0", "--turn", "0", "--duration", "4", "--mag-dist0", dist], b"", d, name);
+        let samples: Vec<Quat<f64>> = lines
+            .iter()
+            .filter(|l| !l.starts_with('#'))
+            .map(|l| match parse_line(l.as_bytes()).unwrap().unwrap().nodes[0] {
+                Some(Orientation::SouEuler { yaw, pitch, roll }) => Quat::from_euler_zyx(rad(roll), rad(pitch), rad(yaw - 180.0)),
+                _ => unreachable!(),
+            })
+            .collect();
+        assert!(samples.len() > 100);
+        samples[samples.len() - 100..].iter().map(|q| q.angle_to(pose).to_degrees()).fold(0.0, f64::max)
+    };
+    let with = err(&elf_cal, "ttyM2");
+    let without = err(&elf, "ttyM3");
+    println!("distorted magnetometer, error to the pose: {without:.2}° with the identity header, {with:.3}° with the fitted one");
+    assert!(with <= 1.5, "{with}");
+    assert!(without > 5.0, "the distortion should matter: {without}");
 }

@@ -115,6 +115,8 @@ pub struct UnitReport {
     pub torn: u64,
     pub unplugs: u64,
     pub diagnostics: u64,
+    /// Unix µs of the simulator's start: motion time t = 0 (see [`motion::Motion`]).
+    pub start_us: u64,
 }
 
 /// One pseudo-terminal: we keep the master; the slave's path is what the link points to.
@@ -253,7 +255,7 @@ fn unit(
     start: Instant,
     wall0: u64,
 ) -> UnitReport {
-    let mut rep = UnitReport { sou: sou.clone(), link: link.clone(), ..Default::default() };
+    let mut rep = UnitReport { sou: sou.clone(), link: link.clone(), start_us: wall0, ..Default::default() };
     let mut g = Gauss::new(config.seed.wrapping_mul(1000).wrapping_add(index as u64));
     let body = motion.body();
     let nodes: Vec<usize> = (0..2).filter_map(|k| body.index_of(&mocap_body::node_id(&sou, k))).collect();

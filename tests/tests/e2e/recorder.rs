@@ -47,7 +47,20 @@ fn session_rows(dir: &Path) -> BTreeMap<String, Vec<String>> {
 /// order, and session.json says nothing was lost.
 fn assert_lossless(session: &Path, log: &Path) {
     let meta = session_json(session);
-    let logged = bridge_log(log);
+    // The bridge flushes its log every 0.5 s: wait until it covers the session.
+    let need = |l: &BTreeMap<String, Vec<String>>| {
+        meta["streams"].as_array().unwrap().iter().all(|s| {
+            l.get(s["sou"].as_str().unwrap()).map(|v| v.len() as u64).unwrap_or(0) > s["last_seq"].as_u64().unwrap()
+        })
+    };
+    let mut logged = bridge_log(log);
+    for _ in 0..60 {
+        if need(&logged) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        logged = bridge_log(log);
+    }
     let rows = session_rows(session);
     let streams = meta["streams"].as_array().unwrap();
     assert!(!streams.is_empty(), "no streams: {meta}");
