@@ -5,12 +5,19 @@ use std::process::Command;
 
 /// `firmware/` in the source tree.
 pub fn firmware_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("firmware dir").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("firmware dir")
+        .to_path_buf()
 }
 
 /// Whether `prog` runs (`prog --version`).
 pub fn have(prog: &str) -> bool {
-    Command::new(prog).arg("--version").output().map(|o| o.status.success()).unwrap_or(false)
+    Command::new(prog)
+        .arg("--version")
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false)
 }
 
 /// Runs `make -C firmware ARGS…`; panics with make's output on failure. Returns stdout.

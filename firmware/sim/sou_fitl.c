@@ -21,6 +21,7 @@
  *          --mag-dist0 / --mag-dist1 d00,d01,..,d22,ox,oy,oz (magnetometer hard/soft iron in the
  *                      sensor frame: m = D m_true + O, uT; default none)
  *          --missing K (sensor K does not answer; repeatable)  --no-mag K (its AK8963 is absent)
+ *          --fail K,T (sensor K and its AK8963 stop answering at simulated time T)
  *          --i2c-hz F (bus clock for the hardware estimate below; default 400000)
  *          --speed X (1 = real time, 0 = as fast as possible; default 1)
  *          --duration S (simulated seconds, 0 = until killed)  --quiet
@@ -213,7 +214,11 @@ static int ak_visible(int k) {
   return mpu[k].present && mpu[k].mag_present && (mpu[k].regs[0x37] & 0x02) && !(mpu[k].regs[0x6A] & 0x20);
 }
 
+static double fail_at[2] = {-1, -1}; /* --fail K T: sensor K stops answering at time T */
+
 static int device_for(uint8_t addr7) {
+  for (int k = 0; k < 2; k++)
+    if (fail_at[k] >= 0 && sim_t() >= fail_at[k]) mpu[k].present = 0;
   if (addr7 == 0x68 && mpu[0].present) return 0;
   if (addr7 == 0x69 && mpu[1].present) return 1;
   if (addr7 == 0x0C) {
@@ -364,6 +369,12 @@ int main(int argc, char **argv) {
     else if (!strcmp(a, "--turn")) turn_s = atof(v);
     else if (!strcmp(a, "--rate")) rate_dps = atof(v);
     else if (!strcmp(a, "--missing")) mpu[atoi(v) & 1].present = 0;
+    else if (!strcmp(a, "--fail")) {
+      int k;
+      double t;
+      if (sscanf(v, "%d,%lf", &k, &t) != 2) return 2;
+      fail_at[k & 1] = t;
+    }
     else if (!strcmp(a, "--no-mag")) mpu[atoi(v) & 1].mag_present = 0;
     else if (!strcmp(a, "--speed")) speed = atof(v);
     else if (!strcmp(a, "--i2c-hz")) i2c_hz = atof(v);

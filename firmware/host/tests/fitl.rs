@@ -43,16 +43,29 @@ const RATE: f64 = 30.0; // deg/s about earth z
 async fn loopback_session() -> (zenoh::Session, String) {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", "\"peer\"").unwrap();
-    c.insert_json5("listen/endpoints", "[\"tcp/127.0.0.1:0\"]").unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c.insert_json5("listen/endpoints", "[\"tcp/127.0.0.1:0\"]")
+        .unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
     let s = zenoh::open(c).await.expect("zenoh session");
-    let loc = s.info().locators().await.into_iter().next().expect("a listening locator").to_string();
+    let loc = s
+        .info()
+        .locators()
+        .await
+        .into_iter()
+        .next()
+        .expect("a listening locator")
+        .to_string();
     (s, loc)
 }
 
 /// Queries `key` once; the first reply's payload as JSON.
 async fn query_json(session: &zenoh::Session, key: &str) -> Option<serde_json::Value> {
-    let replies = session.get(key).timeout(Duration::from_secs(2)).await.ok()?;
+    let replies = session
+        .get(key)
+        .timeout(Duration::from_secs(2))
+        .await
+        .ok()?;
     let reply = replies.recv_async().await.ok()?;
     let bytes = match reply.result() {
         Ok(s) => s.payload().to_bytes().to_vec(),
@@ -100,7 +113,10 @@ impl Proc {
     }
     /// SIGINT, then wait up to `within`; true if it exited successfully.
     fn interrupt(mut self, within: Duration) -> bool {
-        let _ = Command::new("kill").arg("-INT").arg(self.child.id().to_string()).status();
+        let _ = Command::new("kill")
+            .arg("-INT")
+            .arg(self.child.id().to_string())
+            .status();
         let deadline = Instant::now() + within;
         while Instant::now() < deadline {
             if let Ok(Some(st)) = self.child.try_wait() {
@@ -124,10 +140,12 @@ impl Drop for Proc {
 }
 
 fn tools_present() -> bool {
-    let simavr = Path::new("/usr/include/simavr/sim_avr.h").exists();
+    let simavr = Path::new("/usr/include/simavr/sim_avr.h").exists() && Path::new("/usr/include/libelf.h").exists();
     let ok = have("avr-gcc") && have("cc") && have("make") && simavr;
     if !ok {
-        eprintln!("SKIP: firmware-in-the-loop needs avr-gcc, cc, make, libsimavr-dev and libelf-dev");
+        eprintln!(
+            "SKIP: firmware-in-the-loop needs avr-gcc, cc, make, libsimavr-dev and libelf-dev"
+        );
     }
     ok
 }
@@ -143,9 +161,16 @@ fn build(line: &str) -> (PathBuf, PathBuf) {
 fn build_with(line: &str, mag_cal: Option<&Path>) -> (PathBuf, PathBuf) {
     let _g = BUILD_LOCK.lock().unwrap();
     let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
-    let b = tmp.join(format!("fitl-{line}{}", if mag_cal.is_some() { "-magcal" } else { "" }));
+    let b = tmp.join(format!(
+        "fitl-{line}{}",
+        if mag_cal.is_some() { "-magcal" } else { "" }
+    ));
     let harness = tmp.join("sou_fitl");
-    let mut args = vec!["SIM=1".to_string(), format!("LINE={line}"), format!("BUILD={}", b.display())];
+    let mut args = vec![
+        "SIM=1".to_string(),
+        format!("LINE={line}"),
+        format!("BUILD={}", b.display()),
+    ];
     if let Some(m) = mag_cal {
         args.push(format!("MAG_CAL={}", m.display()));
     }
@@ -156,16 +181,30 @@ fn build_with(line: &str, mag_cal: Option<&Path>) -> (PathBuf, PathBuf) {
 
 /// Runs the harness with `args` until it exits (give it `--duration`), reading the pty directly;
 /// `after_cal` is written to the unit once it prints `# calibration done`. Returns every line.
-fn run_direct(harness: &Path, elf: &Path, args: &[&str], after_cal: &[u8], dir: &Path, name: &str) -> (Vec<String>, Vec<String>) {
+fn run_direct(
+    harness: &Path,
+    elf: &Path,
+    args: &[&str],
+    after_cal: &[u8],
+    dir: &Path,
+    name: &str,
+) -> (Vec<String>, Vec<String>) {
     let link = dir.join(name);
     let mut sim = Sim::start(harness, elf, &link, args, dir);
-    let port = std::fs::OpenOptions::new().read(true).write(true).open(&link).expect("open the pty");
+    let port = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(&link)
+        .expect("open the pty");
     let mut w = port.try_clone().unwrap();
     let mut lines = Vec::new();
     let mut sent = false;
     for l in BufReader::new(port).split(b'\n') {
         let Ok(l) = l else { break }; // EIO: the simulator exited
-        let l = String::from_utf8(l).unwrap().trim_end_matches('\r').to_string();
+        let l = String::from_utf8(l)
+            .unwrap()
+            .trim_end_matches('\r')
+            .to_string();
         if !sent && l == "# calibration done" {
             w.write_all(after_cal).unwrap();
             sent = true;
@@ -185,11 +224,15 @@ fn sou_bridge() -> PathBuf {
         let release = profile_dir.file_name().is_some_and(|n| n == "release");
         eprintln!("building sou-bridge into {}", target.display());
         let mut c = Command::new(env!("CARGO"));
-        c.args(["build", "-p", "sou-bridge"]).env("CARGO_TARGET_DIR", target);
+        c.args(["build", "-p", "sou-bridge"])
+            .env("CARGO_TARGET_DIR", target);
         if release {
             c.arg("--release");
         }
-        assert!(c.status().unwrap().success(), "cargo build -p sou-bridge failed");
+        assert!(
+            c.status().unwrap().success(),
+            "cargo build -p sou-bridge failed"
+        );
     }
     assert!(bin.exists(), "{} missing", bin.display());
     bin
@@ -201,15 +244,32 @@ struct Sim {
 }
 impl Sim {
     fn start(harness: &Path, elf: &Path, link: &Path, extra: &[&str], dir: &Path) -> Sim {
-        let stderr = dir.join(format!("fitl-{}.stderr", link.file_name().unwrap().to_string_lossy()));
+        let stderr = dir.join(format!(
+            "fitl-{}.stderr",
+            link.file_name().unwrap().to_string_lossy()
+        ));
         let child = Command::new(harness)
             .arg("--elf")
             .arg(elf)
             .arg("--link")
             .arg(link)
-            .args(["--quiet", "--hold", &HOLD.to_string(), "--turn", &TURN.to_string(), "--rate", &RATE.to_string()])
-            .args(["--pose0", &format!("{},{},{}", POSE0[0], POSE0[1], POSE0[2])])
-            .args(["--pose1", &format!("{},{},{}", POSE1[0], POSE1[1], POSE1[2])])
+            .args([
+                "--quiet",
+                "--hold",
+                &HOLD.to_string(),
+                "--turn",
+                &TURN.to_string(),
+                "--rate",
+                &RATE.to_string(),
+            ])
+            .args([
+                "--pose0",
+                &format!("{},{},{}", POSE0[0], POSE0[1], POSE0[2]),
+            ])
+            .args([
+                "--pose1",
+                &format!("{},{},{}", POSE1[0], POSE1[1], POSE1[2]),
+            ])
             .args(extra)
             .stdout(Stdio::null())
             .stderr(std::fs::File::create(&stderr).unwrap())
@@ -217,13 +277,22 @@ impl Sim {
             .expect("starting sou_fitl");
         let deadline = Instant::now() + Duration::from_secs(10);
         while !link.exists() {
-            assert!(Instant::now() < deadline, "sou_fitl did not create {}", link.display());
+            assert!(
+                Instant::now() < deadline,
+                "sou_fitl did not create {}",
+                link.display()
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
         Sim { child, stderr }
     }
     fn stats(&self) -> Vec<String> {
-        std::fs::read_to_string(&self.stderr).unwrap_or_default().lines().filter(|l| l.starts_with("fitl t=")).map(str::to_string).collect()
+        std::fs::read_to_string(&self.stderr)
+            .unwrap_or_default()
+            .lines()
+            .filter(|l| l.starts_with("fitl t="))
+            .map(str::to_string)
+            .collect()
     }
 }
 impl Drop for Sim {
@@ -249,7 +318,8 @@ fn rad(d: f64) -> f64 {
 fn truth(k: usize, t: f64) -> Quat<f64> {
     let p = if k == 0 { POSE0 } else { POSE1 };
     let psi = RATE * (t - HOLD).clamp(0.0, TURN);
-    Quat::from_axis_angle([0.0, 0.0, 1.0], rad(psi)) * Quat::from_euler_zyx(rad(p[0]), rad(p[1]), rad(p[2]))
+    Quat::from_axis_angle([0.0, 0.0, 1.0], rad(psi))
+        * Quat::from_euler_zyx(rad(p[0]), rad(p[1]), rad(p[2]))
 }
 
 fn wrap180(d: f64) -> f64 {
@@ -257,13 +327,19 @@ fn wrap180(d: f64) -> f64 {
 }
 
 fn unix_us() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_micros() as u64
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_micros() as u64
 }
 
 /// Least-squares slope of y over x.
 fn slope(pts: &[(f64, f64)]) -> f64 {
     let n = pts.len() as f64;
-    let (mx, my) = (pts.iter().map(|p| p.0).sum::<f64>() / n, pts.iter().map(|p| p.1).sum::<f64>() / n);
+    let (mx, my) = (
+        pts.iter().map(|p| p.0).sum::<f64>() / n,
+        pts.iter().map(|p| p.1).sum::<f64>() / n,
+    );
     let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
     let sxx: f64 = pts.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
     sxy / sxx
@@ -299,7 +375,13 @@ async fn through_the_bridge(line: &str) {
         .liveliness()
         .declare_subscriber(keys::alive_all(rig))
         .callback(move |s| {
-            let sou = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
+            let sou = s
+                .key_expr()
+                .as_str()
+                .rsplit('/')
+                .next()
+                .unwrap_or("")
+                .to_string();
             a.lock().unwrap().push((sou, s.kind(), Instant::now()));
         })
         .background()
@@ -312,8 +394,21 @@ async fn through_the_bridge(line: &str) {
     let log = d.join("bridge.log");
     let bridge = Proc::start(
         &bridge_bin,
-        &["--rig", rig, "--port", link.to_str().unwrap(), "--log", log.to_str().unwrap(), "--connect", &loc,
-          "--no-multicast-scouting", "--rescan", "0.2", "--silence", "1"],
+        &[
+            "--rig",
+            rig,
+            "--port",
+            link.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+            "--connect",
+            &loc,
+            "--no-multicast-scouting",
+            "--rescan",
+            "0.2",
+            "--silence",
+            "1",
+        ],
         d,
     );
     // Run through boot + calibration, the hold, the turn and 3 s after it (real time).
@@ -323,8 +418,14 @@ async fn through_the_bridge(line: &str) {
         async move { (last >= t_end).then_some(()) }
     })
     .await;
-    assert!(ok.is_some(), "simulation too slow; stats: {:?}", sim.stats());
-    let status = query_json(&session, &keys::bridge_status(rig)).await.expect("bridge status");
+    assert!(
+        ok.is_some(),
+        "simulation too slow; stats: {:?}",
+        sim.stats()
+    );
+    let status = query_json(&session, &keys::bridge_status(rig))
+        .await
+        .expect("bridge status");
     let stats = sim.stats();
     let last = stats.last().unwrap().clone();
 
@@ -334,22 +435,48 @@ async fn through_the_bridge(line: &str) {
     let _ = sim.child.wait();
     let gone = eventually(Duration::from_secs(10), || {
         let a = alive.clone();
-        async move { a.lock().unwrap().iter().any(|(s, k, t)| s == "N0" && *k == SampleKind::Delete && *t >= killed).then_some(()) }
+        async move {
+            a.lock()
+                .unwrap()
+                .iter()
+                .any(|(s, k, t)| s == "N0" && *k == SampleKind::Delete && *t >= killed)
+                .then_some(())
+        }
     })
     .await;
     let unplug_s = killed.elapsed().as_secs_f64();
-    let after = query_json(&session, &keys::bridge_status(rig)).await.expect("bridge status after the kill");
+    let after = query_json(&session, &keys::bridge_status(rig))
+        .await
+        .expect("bridge status after the kill");
     let bridge_err = bridge.stderr_text();
     let ok = bridge.interrupt(Duration::from_secs(10));
     assert!(ok, "the bridge did not exit cleanly; stderr:\n{bridge_err}");
 
     let samples = got.lock().unwrap().clone();
-    assert!(samples.len() > 300, "only {} samples; status {status}", samples.len());
+    assert!(
+        samples.len() > 300,
+        "only {} samples; status {status}",
+        samples.len()
+    );
     let port = &status["ports"][0];
-    assert_eq!(port["rejected_total"].as_u64(), Some(0), "the bridge rejected lines: {port}");
-    assert!(port["diagnostics"].as_u64().unwrap() >= 5, "diagnostic lines not seen: {port}");
-    assert!(gone.is_some(), "no liveliness Delete after killing the simulator: {:?}", alive.lock().unwrap());
-    let st = after["ports"][0]["state"].as_str().unwrap_or("").to_string();
+    assert_eq!(
+        port["rejected_total"].as_u64(),
+        Some(0),
+        "the bridge rejected lines: {port}"
+    );
+    assert!(
+        port["diagnostics"].as_u64().unwrap() >= 5,
+        "diagnostic lines not seen: {port}"
+    );
+    assert!(
+        gone.is_some(),
+        "no liveliness Delete after killing the simulator: {:?}",
+        alive.lock().unwrap()
+    );
+    let st = after["ports"][0]["state"]
+        .as_str()
+        .unwrap_or("")
+        .to_string();
     assert_ne!(st, "open", "port still open after the kill: {after}");
 
     // Per sample: simulated time and both orientations. v2: the device's micros(); v1 has no
@@ -367,7 +494,9 @@ async fn through_the_bridge(line: &str) {
         };
         let q = |k: usize| match s.nodes[k] {
             Some(Orientation::Quat { w, x, y, z }) => Quat::new(w, x, y, z),
-            Some(Orientation::SouEuler { yaw, pitch, roll }) => Quat::from_euler_zyx(rad(roll), rad(pitch), rad(yaw - 180.0)),
+            Some(Orientation::SouEuler { yaw, pitch, roll }) => {
+                Quat::from_euler_zyx(rad(roll), rad(pitch), rad(yaw - 180.0))
+            }
             None => panic!("node {k} missing: {s:?}"),
         };
         obs.push((t, [q(0), q(1)]));
@@ -379,12 +508,22 @@ async fn through_the_bridge(line: &str) {
     for (t, q) in &obs {
         for k in 0..2 {
             let want = truth(k, *t);
-            let (a, b) = (ArduinoAngles::from_quat(q[k]), ArduinoAngles::from_quat(want));
-            let euler_err = [wrap180(a.yaw - b.yaw), a.pitch - b.pitch, wrap180(a.roll - b.roll)];
+            let (a, b) = (
+                ArduinoAngles::from_quat(q[k]),
+                ArduinoAngles::from_quat(want),
+            );
+            let euler_err = [
+                wrap180(a.yaw - b.yaw),
+                a.pitch - b.pitch,
+                wrap180(a.roll - b.roll),
+            ];
             if *t > HOLD - 2.5 && *t < HOLD - 0.3 {
                 err_hold[k] = err_hold[k].max(q[k].angle_to(want).to_degrees());
                 for e in euler_err {
-                    assert!(e.abs() <= 1.5, "{line} sensor {k} t={t:.3}: angles {a:?} vs the pose {b:?}");
+                    assert!(
+                        e.abs() <= 1.5,
+                        "{line} sensor {k} t={t:.3}: angles {a:?} vs the pose {b:?}"
+                    );
                 }
             }
             if *t > HOLD + 0.5 && *t < HOLD + TURN - 0.3 {
@@ -396,7 +535,12 @@ async fn through_the_bridge(line: &str) {
     }
     // The end: the last 30 samples (simulated time ≥ hold + turn + 2 s), against the final pose.
     let err_end: Vec<f64> = (0..2)
-        .map(|k| obs[obs.len() - 30..].iter().map(|(_, q)| q[k].angle_to(truth(k, 1e9)).to_degrees()).fold(0.0, f64::max))
+        .map(|k| {
+            obs[obs.len() - 30..]
+                .iter()
+                .map(|(_, q)| q[k].angle_to(truth(k, 1e9)).to_degrees())
+                .fold(0.0, f64::max)
+        })
         .collect();
     let rates: Vec<f64> = (0..2).map(|k| slope(&yaw_pts[k])).collect();
     let (t0, t1) = (obs.first().unwrap().0, obs.last().unwrap().0);
@@ -423,21 +567,46 @@ async fn through_the_bridge(line: &str) {
         stat(&last, "fmt_cyc"),
         stats.iter().rev().nth(1).map(|l| stat(l, "hw_lines_1s")).unwrap_or(0.0)
     );
-    assert!(err_hold.iter().all(|e| *e <= 1.5), "{line}: pose not reached: {err_hold:?}");
-    assert!(err_end.iter().all(|e| *e <= 1.5), "{line}: final pose: {err_end:?}");
+    assert!(
+        err_hold.iter().all(|e| *e <= 1.5),
+        "{line}: pose not reached: {err_hold:?}"
+    );
+    assert!(
+        err_end.iter().all(|e| *e <= 1.5),
+        "{line}: final pose: {err_end:?}"
+    );
     if line == "v2" {
         // Exact device time stamps: yaw within 2° of the script all along the turn, rate within 2 %.
-        assert!(yaw_err_turn.iter().all(|e| *e <= 2.0), "yaw does not follow the turn: {yaw_err_turn:?}");
-        assert!(rates.iter().all(|r| (r - RATE).abs() <= 0.02 * RATE), "yaw rate {rates:?}");
-        assert!(seqs.windows(2).all(|w| w[1] > w[0]), "device seq not increasing");
+        assert!(
+            yaw_err_turn.iter().all(|e| *e <= 2.0),
+            "yaw does not follow the turn: {yaw_err_turn:?}"
+        );
+        assert!(
+            rates.iter().all(|r| (r - RATE).abs() <= 0.02 * RATE),
+            "yaw rate {rates:?}"
+        );
+        assert!(
+            seqs.windows(2).all(|w| w[1] > w[0]),
+            "device seq not increasing"
+        );
         let gaps: u64 = seqs.windows(2).map(|w| (w[1] - w[0] - 1) as u64).sum();
-        assert!(gaps <= 2, "{gaps} lines lost between the firmware and the bridge");
+        assert!(
+            gaps <= 2,
+            "{gaps} lines lost between the firmware and the bridge"
+        );
     } else {
         // Arrival times only (pty + bridge latency, scheduling): the rate within 10 %.
-        assert!(rates.iter().all(|r| (r - RATE).abs() <= 0.1 * RATE), "yaw rate {rates:?}");
+        assert!(
+            rates.iter().all(|r| (r - RATE).abs() <= 0.1 * RATE),
+            "yaw rate {rates:?}"
+        );
     }
     assert!(rate >= 60.0, "{rate:.1} lines/s < 60");
-    assert_eq!(stat(&last, "conflicts"), 0.0, "both MPUs had their bypass on at once");
+    assert_eq!(
+        stat(&last, "conflicts"),
+        0.0,
+        "both MPUs had their bypass on at once"
+    );
     let fuse = stat(&last, "fuse_cyc");
     assert!(fuse > 10_000.0 && fuse < 80_000.0, "{fuse}");
 }
@@ -464,17 +633,50 @@ fn v1_missing_sensor_and_id_command() {
     let (lines, stats) = run_direct(
         &harness,
         &elf,
-        &["--missing", "1", "--speed", "2", "--duration", "9", "--pose0", "0,0,45", "--acc-bias0", "0.025,-0.015,0.01"],
+        &[
+            "--missing",
+            "1",
+            "--speed",
+            "2",
+            "--duration",
+            "9",
+            "--pose0",
+            "0,0,45",
+            "--acc-bias0",
+            "0.025,-0.015,0.01",
+        ],
         b"ID N7\nMAGRAW 0\n",
         dir.path(),
         "ttyV1",
     );
     let diags: Vec<&String> = lines.iter().filter(|l| l.starts_with('#')).collect();
-    println!("{} lines, diagnostics: {:#?}", lines.len(), diags.iter().filter(|l| !l.starts_with("#M")).collect::<Vec<_>>());
-    assert!(diags.iter().any(|l| l.contains("0x69") && l.contains("no answer")), "{diags:?}");
-    assert!(diags.iter().any(|l| l.contains("0x69") && l.contains("missing")), "{diags:?}");
+    println!(
+        "{} lines, diagnostics: {:#?}",
+        lines.len(),
+        diags
+            .iter()
+            .filter(|l| !l.starts_with("#M"))
+            .collect::<Vec<_>>()
+    );
+    assert!(
+        diags
+            .iter()
+            .any(|l| l.contains("0x69") && l.contains("no answer")),
+        "{diags:?}"
+    );
+    assert!(
+        diags
+            .iter()
+            .any(|l| l.contains("0x69") && l.contains("missing")),
+        "{diags:?}"
+    );
     assert!(diags.iter().any(|l| *l == "# id N7 (eeprom)"), "{diags:?}");
-    assert!(diags.iter().any(|l| l.contains("0x68") && l.contains("level, accel bias calibrated")), "{diags:?}");
+    assert!(
+        diags
+            .iter()
+            .any(|l| l.contains("0x68") && l.contains("level, accel bias calibrated")),
+        "{diags:?}"
+    );
     // MAGRAW 0: raw magnetometer samples in µT (sensor frame, ASA applied): the simulated field is
     // 50 µT, so this checks the AK8963 register scaling and sensitivity adjustment end to end.
     let raw: Vec<f64> = lines
@@ -487,26 +689,44 @@ fn v1_missing_sensor_and_id_command() {
         })
         .collect();
     let mean = raw.iter().sum::<f64>() / raw.len() as f64;
-    println!("MAGRAW 0: {} samples, mean |m| = {mean:.3} µT (simulated field 50 µT)", raw.len());
-    assert!(raw.len() > 100 && (mean - 50.0).abs() < 0.5, "{} samples, mean {mean}", raw.len());
+    println!(
+        "MAGRAW 0: {} samples, mean |m| = {mean:.3} µT (simulated field 50 µT)",
+        raw.len()
+    );
+    assert!(
+        raw.len() > 100 && (mean - 50.0).abs() < 0.5,
+        "{} samples, mean {mean}",
+        raw.len()
+    );
     assert!(diags.iter().any(|l| *l == "# magraw on"), "{diags:?}");
     let mut n = [0usize; 2];
     let mut err = 0.0f64;
     for l in lines.iter().filter(|l| !l.starts_with('#')) {
-        let p = parse_line(l.as_bytes()).unwrap_or_else(|e| panic!("{l}: {e}")).unwrap();
+        let p = parse_line(l.as_bytes())
+            .unwrap_or_else(|e| panic!("{l}: {e}"))
+            .unwrap();
         let id = if p.sou == "N0" { 0 } else { 1 };
         assert!(p.sou == "N0" || p.sou == "N7", "{l}");
         n[id] += 1;
-        assert!(l.ends_with(",180.00,0.00,0.00"), "the missing sensor's fields: {l}");
+        assert!(
+            l.ends_with(",180.00,0.00,0.00"),
+            "the missing sensor's fields: {l}"
+        );
         if let Some(Orientation::SouEuler { yaw, pitch, roll }) = p.nodes[0] {
             let want = ArduinoAngles::from_quat(Quat::from_euler_zyx(0.0, 0.0, rad(45.0)));
             // Before the turn only (the stream has no time stamps; the first 150 lines after calibration).
             if n[0] + n[1] < 150 {
-                err = err.max(wrap180(yaw - want.yaw).abs()).max((pitch - want.pitch).abs()).max(wrap180(roll - want.roll).abs());
+                err = err
+                    .max(wrap180(yaw - want.yaw).abs())
+                    .max((pitch - want.pitch).abs())
+                    .max(wrap180(roll - want.roll).abs());
             }
         }
     }
-    println!("v1: {} lines as N0, {} as N7; max angle error before the turn {err:.3}°", n[0], n[1]);
+    println!(
+        "v1: {} lines as N0, {} as N7; max angle error before the turn {err:.3}°",
+        n[0], n[1]
+    );
     assert!(n[0] >= 1 && n[1] > 100, "{n:?}");
     assert!(err <= 1.5, "{err}");
     println!("harness: {}", stats.last().unwrap());
@@ -527,7 +747,20 @@ fn magnetometer_calibration_end_to_end() {
     let (lines, _) = run_direct(
         &harness,
         &elf,
-        &["--missing", "1", "--speed", "0", "--hold", "2", "--tumble", "40", "--duration", "43", "--mag-dist0", dist],
+        &[
+            "--missing",
+            "1",
+            "--speed",
+            "0",
+            "--hold",
+            "2",
+            "--tumble",
+            "40",
+            "--duration",
+            "43",
+            "--mag-dist0",
+            dist,
+        ],
         b"MAGRAW 0\n",
         d,
         "ttyM1",
@@ -550,29 +783,123 @@ fn magnetometer_calibration_end_to_end() {
         cal.raw_rel_std * 100.0,
         cal.spread_rel_std * 100.0
     );
-    assert!(cal.raw_rel_std > 0.05 && cal.spread_rel_std <= 0.01, "{cal:?}");
+    assert!(
+        cal.raw_rel_std > 0.05 && cal.spread_rel_std <= 0.01,
+        "{cal:?}"
+    );
     let header = d.join("mag_cal.h");
-    std::fs::write(&header, mocap_magcal::c_header([&cal, &mocap_magcal::MagCal::identity()])).unwrap();
+    std::fs::write(
+        &header,
+        mocap_magcal::c_header([&cal, &mocap_magcal::MagCal::identity()]),
+    )
+    .unwrap();
     let (elf_cal, _) = build_with("v1", Some(&header));
 
     // A constant pose with the same distortion: heading error with and without the correction.
     let pose = Quat::from_euler_zyx(rad(POSE0[0]), rad(POSE0[1]), rad(POSE0[2]));
     let err = |elf: &Path, name: &str| -> f64 {
-        let (lines, _) = run_direct(&harness, elf, &["--missing", "1", "--speed", "0", "--turn", "0", "--duration", "4", "--mag-dist0", dist], b"", d, name);
+        let (lines, _) = run_direct(
+            &harness,
+            elf,
+            &[
+                "--missing",
+                "1",
+                "--speed",
+                "0",
+                "--turn",
+                "0",
+                "--duration",
+                "4",
+                "--mag-dist0",
+                dist,
+            ],
+            b"",
+            d,
+            name,
+        );
         let samples: Vec<Quat<f64>> = lines
             .iter()
             .filter(|l| !l.starts_with('#'))
-            .map(|l| match parse_line(l.as_bytes()).unwrap().unwrap().nodes[0] {
-                Some(Orientation::SouEuler { yaw, pitch, roll }) => Quat::from_euler_zyx(rad(roll), rad(pitch), rad(yaw - 180.0)),
-                _ => unreachable!(),
-            })
+            .map(
+                |l| match parse_line(l.as_bytes()).unwrap().unwrap().nodes[0] {
+                    Some(Orientation::SouEuler { yaw, pitch, roll }) => {
+                        Quat::from_euler_zyx(rad(roll), rad(pitch), rad(yaw - 180.0))
+                    }
+                    _ => unreachable!(),
+                },
+            )
             .collect();
         assert!(samples.len() > 100);
-        samples[samples.len() - 100..].iter().map(|q| q.angle_to(pose).to_degrees()).fold(0.0, f64::max)
+        samples[samples.len() - 100..]
+            .iter()
+            .map(|q| q.angle_to(pose).to_degrees())
+            .fold(0.0, f64::max)
     };
     let with = err(&elf_cal, "ttyM2");
     let without = err(&elf, "ttyM3");
     println!("distorted magnetometer, error to the pose: {without:.2}° with the identity header, {with:.3}° with the fitted one");
     assert!(with <= 1.5, "{with}");
     assert!(without > 5.0, "the distortion should matter: {without}");
+}
+
+/// A sensor that stops answering while running (v2): the firmware drops it after 10 failed reads
+/// with a `#` diagnostic and keeps going on the other — present bit cleared, fields empty.
+#[test]
+fn v2_sensor_fails_while_running() {
+    if !tools_present() {
+        return;
+    }
+    let (elf, harness) = build("v2");
+    let dir = tempfile::tempdir().unwrap();
+    let fail_t = 3.0;
+    let (lines, _) = run_direct(
+        &harness,
+        &elf,
+        &[
+            "--speed",
+            "0",
+            "--duration",
+            "5",
+            "--fail",
+            &format!("1,{fail_t}"),
+        ],
+        b"",
+        dir.path(),
+        "ttyF",
+    );
+    let mut before = 0;
+    let mut after = 0;
+    let mut dropped_at = None;
+    for l in &lines {
+        if l.starts_with('#') {
+            if l.contains("0x69") && l.contains("sensor dropped") {
+                dropped_at = Some(before + after);
+            }
+            continue;
+        }
+        let p = parse_line(l.as_bytes())
+            .unwrap_or_else(|e| panic!("{l}: {e}"))
+            .unwrap();
+        let dev = p.device.unwrap();
+        let t = dev.t_us as f64 / 1e6;
+        assert!(p.nodes[0].is_some(), "{l}");
+        if t < fail_t - 0.01 {
+            assert_eq!(dev.flags, 0x0f, "{l}");
+            before += 1;
+        } else if t > fail_t + 0.2 {
+            assert_eq!(dev.flags, 0x05, "{l}");
+            assert!(p.nodes[1].is_none() && l.contains(",,,,"), "{l}");
+            after += 1;
+        }
+    }
+    println!("sensor 1 failed at {fail_t} s: {before} lines before with both, {after} after with sensor 0 only");
+    assert!(
+        dropped_at.is_some(),
+        "no 'sensor dropped' diagnostic: {:?}",
+        lines
+            .iter()
+            .filter(|l| l.starts_with('#'))
+            .collect::<Vec<_>>()
+    );
+    assert!(before > 50 && after > 100, "{before} {after}");
 }

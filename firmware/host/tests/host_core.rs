@@ -7,7 +7,10 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 
-use mocap_fusion::{from_acc, from_acc_mag, ArduinoAngles, ImuSynth, Madgwick, Mode, Quat, Skip, SynthConfig, UpdateKind};
+use mocap_fusion::{
+    from_acc, from_acc_mag, ArduinoAngles, ImuSynth, Madgwick, Mode, Quat, Skip, SynthConfig,
+    UpdateKind,
+};
 use mocap_wire::line::{format_v1, format_v2, parse_line};
 use sou_firmware_tests::{firmware_dir, have};
 
@@ -19,7 +22,14 @@ fn host_binary() -> Option<PathBuf> {
     let fw = firmware_dir();
     let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sou_host");
     let st = Command::new("g++")
-        .args(["-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-o"])
+        .args([
+            "-O2",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-ffp-contract=off",
+            "-o",
+        ])
         .arg(&out)
         .arg(fw.join("host/sou_host.cpp"))
         .arg(fw.join("sou/madgwick.cpp"))
@@ -41,7 +51,11 @@ fn run(bin: &PathBuf, cmds: &str) -> Vec<String> {
         .output()
         .unwrap();
     assert!(out.status.success());
-    let v: Vec<String> = String::from_utf8(out.stdout).unwrap().lines().map(str::to_string).collect();
+    let v: Vec<String> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect();
     assert_eq!(v.len(), cmds.lines().count(), "one answer per command");
     v
 }
@@ -65,16 +79,24 @@ fn kind_code(k: UpdateKind) -> i32 {
 fn parse_q(ans: &str) -> (i32, Quat<f32>) {
     let f: Vec<&str> = ans.split(' ').collect();
     assert_eq!(f.len(), 5, "{ans}");
-    (f[0].parse().unwrap(), Quat::new(unh(f[1]), unh(f[2]), unh(f[3]), unh(f[4])))
+    (
+        f[0].parse().unwrap(),
+        Quat::new(unh(f[1]), unh(f[2]), unh(f[3]), unh(f[4])),
+    )
 }
 fn qdiff(a: Quat<f32>, b: Quat<f32>) -> f32 {
-    [(a.w - b.w), (a.x - b.x), (a.y - b.y), (a.z - b.z)].iter().fold(0.0f32, |m, d| m.max(d.abs()))
+    [(a.w - b.w), (a.x - b.x), (a.y - b.y), (a.z - b.z)]
+        .iter()
+        .fold(0.0f32, |m, d| m.max(d.abs()))
 }
 
 struct Lcg(u64);
 impl Lcg {
     fn u(&mut self) -> f64 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (self.0 >> 11) as f64 / (1u64 << 53) as f64
     }
     fn r(&mut self, lo: f64, hi: f64) -> f64 {
@@ -95,9 +117,15 @@ fn trajectory(seed: u64, n: usize) -> Vec<Step> {
     for i in 0..n {
         let dt = r.r(0.010, 0.017);
         t += dt;
-        let w = [1.5 * (0.7 * t).sin(), 1.0 * (1.3 * t).cos(), 2.0 * (0.4 * t).sin()];
+        let w = [
+            1.5 * (0.7 * t).sin(),
+            1.0 * (1.3 * t).cos(),
+            2.0 * (0.4 * t).sin(),
+        ];
         let n_ = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
-        let q_new = (q * Quat::from_axis_angle(w, n_ * dt)).normalized().unwrap();
+        let q_new = (q * Quat::from_axis_angle(w, n_ * dt))
+            .normalized()
+            .unwrap();
         let s = synth.sample(q, q_new, dt);
         q = q_new;
         let f3 = |v: [f64; 3]| [v[0] as f32, v[1] as f32, v[2] as f32];
@@ -132,23 +160,61 @@ fn madgwick_matches_the_rust_core() {
         let traj = trajectory(seed, 1500);
         let (_, a0, m0, _) = traj[0];
         let q0 = from_acc_mag(a0, m0.unwrap()).unwrap();
-        let mut cmds = format!("F {}\nA {} {} {} {} {} {}\nS {} {} {} {}\n", h(beta), h(a0[0]), h(a0[1]), h(a0[2]),
-            h(m0.unwrap()[0]), h(m0.unwrap()[1]), h(m0.unwrap()[2]), h(q0.w), h(q0.x), h(q0.y), h(q0.z));
+        let mut cmds = format!(
+            "F {}\nA {} {} {} {} {} {}\nS {} {} {} {}\n",
+            h(beta),
+            h(a0[0]),
+            h(a0[1]),
+            h(a0[2]),
+            h(m0.unwrap()[0]),
+            h(m0.unwrap()[1]),
+            h(m0.unwrap()[2]),
+            h(q0.w),
+            h(q0.x),
+            h(q0.y),
+            h(q0.z)
+        );
         let mut rust = Madgwick::<f32>::with_quaternion(beta, Mode::Paper, q0);
         let mut expect = Vec::new();
         for (g, a, m, dt) in &traj {
             let k = rust.update(*g, *a, *m, *dt);
             expect.push((kind_code(k), rust.quaternion()));
             match m {
-                Some(m) => writeln!(cmds, "M {} {} {} {} {} {} {} {} {} {}", h(g[0]), h(g[1]), h(g[2]), h(a[0]), h(a[1]), h(a[2]), h(m[0]), h(m[1]), h(m[2]), h(*dt)),
-                None => writeln!(cmds, "I {} {} {} {} {} {} {}", h(g[0]), h(g[1]), h(g[2]), h(a[0]), h(a[1]), h(a[2]), h(*dt)),
+                Some(m) => writeln!(
+                    cmds,
+                    "M {} {} {} {} {} {} {} {} {} {}",
+                    h(g[0]),
+                    h(g[1]),
+                    h(g[2]),
+                    h(a[0]),
+                    h(a[1]),
+                    h(a[2]),
+                    h(m[0]),
+                    h(m[1]),
+                    h(m[2]),
+                    h(*dt)
+                ),
+                None => writeln!(
+                    cmds,
+                    "I {} {} {} {} {} {} {}",
+                    h(g[0]),
+                    h(g[1]),
+                    h(g[2]),
+                    h(a[0]),
+                    h(a[1]),
+                    h(a[2]),
+                    h(*dt)
+                ),
             }
             .unwrap();
         }
         let ans = run(&bin, &cmds);
         let (ok, qa) = parse_q(&ans[1]);
         assert_eq!(ok, 1);
-        assert!(qdiff(qa, q0) <= 1e-6, "from_acc_mag: host {qa:?} rust {q0:?}");
+        assert!(
+            qdiff(qa, q0) <= 1e-6,
+            "from_acc_mag: host {qa:?} rust {q0:?}"
+        );
         assert!(ans[2] == "ok 1");
         for (i, (a, (kind, q))) in ans[3..].iter().zip(&expect).enumerate() {
             let (hk, hq) = parse_q(a);
@@ -161,7 +227,9 @@ fn madgwick_matches_the_rust_core() {
             identical += (hq == *q) as usize;
         }
     }
-    println!("Madgwick paper mode f32: {steps} updates, max |Δq| = {worst:e}, {identical} bit-identical");
+    println!(
+        "Madgwick paper mode f32: {steps} updates, max |Δq| = {worst:e}, {identical} bit-identical"
+    );
 }
 
 #[test]
@@ -169,7 +237,8 @@ fn initial_orientation_and_angles_match() {
     let Some(bin) = host_binary() else { return };
     let mut r = Lcg(99);
     let mut cmds = String::new();
-    let mut expect: Vec<(Option<Quat<f32>>, Option<Quat<f32>>, Quat<f32>)> = Vec::new();
+    type Case = (Option<Quat<f32>>, Option<Quat<f32>>, Quat<f32>);
+    let mut expect: Vec<Case> = Vec::new();
     for i in 0..400 {
         let q = Quat::<f64>::from_euler_zyx(r.r(-3.1, 3.1), r.r(-1.55, 1.55), r.r(-3.1, 3.1));
         let acc = q.rotate_inverse([0.0, 0.0, 9.81]);
@@ -186,7 +255,17 @@ fn initial_orientation_and_angles_match() {
             a = [9.81, 0.0, 0.0]; // x axis vertical: from_acc's fallback
         }
         let qf: Quat<f32> = q.cast();
-        writeln!(cmds, "A {} {} {} {} {} {}", h(a[0]), h(a[1]), h(a[2]), h(m[0]), h(m[1]), h(m[2])).unwrap();
+        writeln!(
+            cmds,
+            "A {} {} {} {} {} {}",
+            h(a[0]),
+            h(a[1]),
+            h(a[2]),
+            h(m[0]),
+            h(m[1]),
+            h(m[2])
+        )
+        .unwrap();
         writeln!(cmds, "G {} {} {}", h(a[0]), h(a[1]), h(a[2])).unwrap();
         writeln!(cmds, "E {} {} {} {}", h(qf.w), h(qf.x), h(qf.y), h(qf.z)).unwrap();
         expect.push((from_acc_mag(a, m), from_acc(a), qf));
@@ -198,7 +277,10 @@ fn initial_orientation_and_angles_match() {
             match want {
                 Some(w) => {
                     assert_eq!(ok, 1, "case {i}/{k}");
-                    assert!(qdiff(hq, *w) <= 1e-6, "case {i}/{k}: host {hq:?} rust {w:?}");
+                    assert!(
+                        qdiff(hq, *w) <= 1e-6,
+                        "case {i}/{k}: host {hq:?} rust {w:?}"
+                    );
                 }
                 None => assert_eq!(ok, 0, "case {i}/{k}"),
             }
@@ -218,25 +300,48 @@ fn lines_are_identical_to_mocap_wire() {
     let mut cmds = String::new();
     let mut expect = Vec::new();
     // Edge values: exact ties (round half to even), negative zero, values that round to ±0, ends.
-    let edges: [f32; 14] = [0.125, 0.375, -0.125, 2.675, -0.0, -0.001, -0.004999, 359.995, 360.0, 0.0, -180.0, 180.0, 90.0, -90.0];
+    let edges: [f32; 14] = [
+        0.125, 0.375, -0.125, 2.675, -0.0, -0.001, -0.004999, 359.995, 360.0, 0.0, -180.0, 180.0,
+        90.0, -90.0,
+    ];
     for i in 0..600 {
-        let mut e = [r.r(0.0, 360.0) as f32, r.r(-90.0, 90.0) as f32, r.r(-180.0, 180.0) as f32,
-                     r.r(0.0, 360.0) as f32, r.r(-90.0, 90.0) as f32, r.r(-180.0, 180.0) as f32];
+        let mut e = [
+            r.r(0.0, 360.0) as f32,
+            r.r(-90.0, 90.0) as f32,
+            r.r(-180.0, 180.0) as f32,
+            r.r(0.0, 360.0) as f32,
+            r.r(-90.0, 90.0) as f32,
+            r.r(-180.0, 180.0) as f32,
+        ];
         if i < edges.len() {
             e[(i % 3) + 3] = edges[i].clamp(-90.0, 90.0);
             e[2] = edges[i].clamp(-180.0, 180.0);
             e[0] = edges[i].abs();
         }
         let sou = ["N0", "N5", "Z9", "abc123DEF4567890"][i % 4];
-        writeln!(cmds, "V1 {sou} {}", e.iter().map(|v| h(*v)).collect::<Vec<_>>().join(" ")).unwrap();
+        writeln!(
+            cmds,
+            "V1 {sou} {}",
+            e.iter().map(|v| h(*v)).collect::<Vec<_>>().join(" ")
+        )
+        .unwrap();
         let d = |k: usize| e[k] as f64;
         expect.push(format_v1(sou, [d(0), d(1), d(2)], [d(3), d(4), d(5)]));
     }
-    let smalls: [f32; 8] = [4.9e-6, -4.9e-6, 5.1e-6, -5.1e-6, -0.0, 0.000015, -0.000025, 1.0];
+    let smalls: [f32; 8] = [
+        4.9e-6, -4.9e-6, 5.1e-6, -5.1e-6, -0.0, 0.000015, -0.000025, 1.0,
+    ];
     for i in 0..600 {
         let mut q = [[0f32; 4]; 2];
         for qk in q.iter_mut() {
-            let v = Quat::<f64>::new(r.r(-1.0, 1.0), r.r(-1.0, 1.0), r.r(-1.0, 1.0), r.r(-1.0, 1.0)).normalized().unwrap();
+            let v = Quat::<f64>::new(
+                r.r(-1.0, 1.0),
+                r.r(-1.0, 1.0),
+                r.r(-1.0, 1.0),
+                r.r(-1.0, 1.0),
+            )
+            .normalized()
+            .unwrap();
             *qk = [v.w as f32, v.x as f32, v.y as f32, v.z as f32];
         }
         if i < 8 {
@@ -245,12 +350,32 @@ fn lines_are_identical_to_mocap_wire() {
         }
         let present = [i % 5 != 3, i % 7 != 4];
         let seq = [0u32, u32::MAX, 41][i % 3].wrapping_add((r.u() * 1e9) as u32 * (i > 3) as u32);
-        let t = if i == 1 { u32::MAX } else { (r.u() * 4.2e9) as u32 };
+        let t = if i == 1 {
+            u32::MAX
+        } else {
+            (r.u() * 4.2e9) as u32
+        };
         let mf = (r.u() * 16.0) as u8 & 0x0f;
         let sou = ["N3", "N0", "X12345678901234Y"][i % 3];
-        writeln!(cmds, "V2 {sou} {seq} {t} {mf:02x} {} {} {} {}", present[0] as u8, present[1] as u8,
-            q[0].iter().map(|v| h(*v)).collect::<Vec<_>>().join(" "), q[1].iter().map(|v| h(*v)).collect::<Vec<_>>().join(" ")).unwrap();
-        let qd = |k: usize| present[k].then(|| [q[k][0] as f64, q[k][1] as f64, q[k][2] as f64, q[k][3] as f64]);
+        writeln!(
+            cmds,
+            "V2 {sou} {seq} {t} {mf:02x} {} {} {} {}",
+            present[0] as u8,
+            present[1] as u8,
+            q[0].iter().map(|v| h(*v)).collect::<Vec<_>>().join(" "),
+            q[1].iter().map(|v| h(*v)).collect::<Vec<_>>().join(" ")
+        )
+        .unwrap();
+        let qd = |k: usize| {
+            present[k].then(|| {
+                [
+                    q[k][0] as f64,
+                    q[k][1] as f64,
+                    q[k][2] as f64,
+                    q[k][3] as f64,
+                ]
+            })
+        };
         expect.push(format_v2(sou, seq, t, mf, [qd(0), qd(1)]));
     }
     let ans = run(&bin, &cmds);
@@ -276,13 +401,20 @@ fn generated_mag_cal_header_compiles() {
         .map(|i| {
             let t = i as f64 * 0.1;
             let (la, lo) = (1.4 * (2.0 * t).sin(), t);
-            [40.0 * la.cos() * lo.cos() + 5.0, 55.0 * la.cos() * lo.sin() - 3.0, 47.0 * la.sin() + 1.0]
+            [
+                40.0 * la.cos() * lo.cos() + 5.0,
+                55.0 * la.cos() * lo.sin() - 3.0,
+                47.0 * la.sin() + 1.0,
+            ]
         })
         .collect();
     let cal = mocap_magcal::fit(&pts).unwrap();
     for (name, header) in [
         ("generated", cal.to_c_header()),
-        ("committed", std::fs::read_to_string(firmware_dir().join("sou/mag_cal.h")).unwrap()),
+        (
+            "committed",
+            std::fs::read_to_string(firmware_dir().join("sou/mag_cal.h")).unwrap(),
+        ),
     ] {
         std::fs::write(dir.path().join("mag_cal.h"), &header).unwrap();
         let src = dir.path().join("t.cpp");
@@ -294,13 +426,26 @@ fn generated_mag_cal_header_compiles() {
         )
         .unwrap();
         let exe = dir.path().join("t");
-        let st = Command::new("g++").arg("-Wall").arg("-Werror").arg("-o").arg(&exe).arg(&src).status().unwrap();
+        let st = Command::new("g++")
+            .arg("-Wall")
+            .arg("-Werror")
+            .arg("-o")
+            .arg(&exe)
+            .arg(&src)
+            .status()
+            .unwrap();
         assert!(st.success(), "{name} header does not compile:\n{header}");
         let out = String::from_utf8(Command::new(&exe).output().unwrap().stdout).unwrap();
         let v: Vec<f64> = out.split_whitespace().map(|x| x.parse().unwrap()).collect();
         if name == "generated" {
-            assert!((v[0] - cal.offset[0]).abs() < 1e-4 && (v[1] - cal.offset[2]).abs() < 1e-4, "{out}");
-            assert!((v[2] - cal.soft[0][0]).abs() < 1e-5 && (v[3] - cal.soft[2][1]).abs() < 1e-5, "{out}");
+            assert!(
+                (v[0] - cal.offset[0]).abs() < 1e-4 && (v[1] - cal.offset[2]).abs() < 1e-4,
+                "{out}"
+            );
+            assert!(
+                (v[2] - cal.soft[0][0]).abs() < 1e-5 && (v[3] - cal.soft[2][1]).abs() < 1e-5,
+                "{out}"
+            );
         } else {
             assert_eq!(v, vec![0.0, 0.0, 1.0, 0.0]);
         }

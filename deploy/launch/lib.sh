@@ -1,0 +1,133 @@
+# Shared by deploy/launch/*.sh (sourced, not run): start nodes, check they came up, stop them all.
+#
+# Every node runs in its own session (setsid), so a Ctrl-C in the terminal reaches only the launch
+# script, which then stops the nodes in reverse order with one SIGINT each (the nodes' clean stop;
+# a second SIGINT would make them exit at once), waits up to STOP_WAIT s, then SIGKILLs stragglers.
+# Lines the tests parse: "launch: pid NAME PID", "launch: up NAME", "launch: stopped NAME rc".
+
+repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
+MOCAP_BIN="${MOCAP_BIN:-$repo/target/debug}"
+STOP_WAIT="${STOP_WAIT:-20}"
+
+node_names=()
+node_pids=()
+zargs=()          # Zenoh flags for the bridge
+cargs=()          # Zenoh flags for every other node
+stopping=0
+
+need_bin() {
+  local b
+  for b in "$@"; do
+    [ -x "$MOCAP_BIN/$b" ] || { echo "launch: $MOCAP_BIN/$b not found: build it (cargo build --workspace --bins) or set MOCAP_BIN" >&2; exit 2; }
+  done
+}
+
+# start NAME COMMAND... : runs COMMAND in the background, stdout → $logdir/NAME.out, stderr → $logdir/NAME.log.
+start() {
+  local name="$1"; shift
+  setsid "$@" > "$logdir/$name.out" 2> "$logdir/$name.log" < /dev/null &
+  node_names+=("$name")
+  node_pids+=("$!")
+  echo "launch: pid $name $!"
+}
+
+pid_of() {
+  local i
+  for i in "${!node_names[@]}"; do
+    [ "${node_names[$i]}" = "$1" ] && { echo "${node_pids[$i]}"; return 0; }
+  done
+  return 1
+}
+
+# wait_up NAME SECONDS COMMAND... : retries COMMAND (a status query) until it succeeds; fails if the
+# node died or SECONDS passed. The query's output is kept in $logdir/NAME.status.json.
+wait_up() {
+  local name="$1" secs="$2"; shift 2
+  local pid deadline
+  pid="$(pid_of "$name")"
+  deadline=$(( $(date +%s) + secs ))
+  while :; do
+    if ! kill -0 "$pid" 2>/dev/null; then
+      echo "launch: $name died while starting; its log ($logdir/$name.log):" >&2
+      tail -n 20 "$logdir/$name.log" >&2
+      return 1
+    fi
+    if "$@" > "$logdir/$name.status.json" 2>> "$logdir/status-queries.log"; then
+      echo "launch: up $name"
+      return 0
+    fi
+    if [ "$(date +%s)" -ge "$deadline" ]; then
+      echo "launch: $name did not answer its status query within $secs s; its log ($logdir/$name.log):" >&2
+      tail -n 20 "$logdir/$name.log" >&2
+      return 1
+    fi
+    sleep 0.3
+  done
+}
+
+# stop_all: SIGINT each node (last started first), wait, SIGKILL what is left. Idempotent.
+stop_all() {
+  [ "$stopping" = 1 ] && return 0
+  stopping=1
+  local i pid name rc deadline
+  for (( i=${#node_pids[@]}-1; i>=0; i-- )); do
+    pid="${node_pids[$i]}"; name="${node_names[$i]}"
+    kill -0 "$pid" 2>/dev/null || continue
+    kill -INT "$pid" 2>/dev/null || true
+    deadline=$(( $(date +%s) + STOP_WAIT ))
+    while kill -0 "$pid" 2>/dev/null && [ "$(date +%s)" -lt "$deadline" ]; do sleep 0.1; done
+    if kill -0 "$pid" 2>/dev/null; then
+      echo "launch: $name ($pid) did not stop within $STOP_WAIT s: SIGKILL" >&2
+      kill -KILL "$pid" 2>/dev/null || true
+    fi
+  done
+  for i in "${!node_pids[@]}"; do
+    rc=0
+    wait "${node_pids[$i]}" 2>/dev/null || rc=$?
+    echo "launch: stopped ${node_names[$i]} $rc"
+  done
+}
+
+on_signal() {
+  echo
+  echo "launch: signal received, stopping every node"
+  stop_all
+  exit 130
+}
+
+# supervise [SECONDS] : returns when SECONDS passed (0 = until a signal); exits 1 (after stopping
+# everything) as soon as any node dies.
+supervise() {
+  local secs="${1:-0}" start_s i
+  start_s=$(date +%s)
+  while :; do
+    for i in "${!node_pids[@]}"; do
+      if ! kill -0 "${node_pids[$i]}" 2>/dev/null; then
+        echo "launch: ${node_names[$i]} (pid ${node_pids[$i]}) died; its log ($logdir/${node_names[$i]}.log):" >&2
+        tail -n 20 "$logdir/${node_names[$i]}.log" >&2
+        stop_all
+        exit 1
+      fi
+    done
+    if [ "$secs" != 0 ] && [ $(( $(date +%s) - start_s )) -ge "$secs" ]; then
+      return 0
+    fi
+    sleep 0.5
+  done
+}
+
+# zenoh_setup CONFIG LOCAL_PORT : fills zargs (bridge) and cargs (the others).
+#   CONFIG non-empty → `-c CONFIG` for every node. LOCAL_PORT non-empty → an isolated loopback setup:
+#   the bridge listens on tcp/127.0.0.1:PORT, the others are its clients, no multicast scouting.
+zenoh_setup() {
+  local config="$1" port="$2"
+  zargs=(); cargs=()
+  if [ -n "$config" ]; then zargs+=(-c "$config"); cargs+=(-c "$config"); fi
+  if [ -n "$port" ]; then
+    zargs+=(--listen "tcp/127.0.0.1:$port" --no-multicast-scouting)
+    cargs+=(--mode client --connect "tcp/127.0.0.1:$port" --no-multicast-scouting)
+  fi
+}
+
+trap on_signal INT TERM
+trap 'stop_all' EXIT
