@@ -116,16 +116,24 @@ supervise() {
   done
 }
 
-# zenoh_setup CONFIG LOCAL_PORT : fills zargs (bridge) and cargs (the others).
-#   CONFIG non-empty → `-c CONFIG` for every node. LOCAL_PORT non-empty → an isolated loopback setup:
-#   the bridge listens on tcp/127.0.0.1:PORT, the others are its clients, no multicast scouting.
+# zenoh_setup CONFIG LOCAL_PORT JOIN : fills zargs (bridge) and cargs (the others).
+#   CONFIG non-empty → `-c CONFIG` for every node.
+#   LOCAL_PORT non-empty → an isolated loopback setup: the bridge listens on tcp/127.0.0.1:PORT, the
+#   others are its clients, no multicast scouting.
+#   JOIN non-empty (an endpoint) → join another launch's network: the bridge connects to JOIN as a
+#   peer, the others are clients of JOIN, no multicast scouting (several rigs on one network).
 zenoh_setup() {
-  local config="$1" port="$2"
+  local config="$1" port="$2" join="${3:-}"
   zargs=(); cargs=()
   if [ -n "$config" ]; then zargs+=(-c "$config"); cargs+=(-c "$config"); fi
   if [ -n "$port" ]; then
     zargs+=(--listen "tcp/127.0.0.1:$port" --no-multicast-scouting)
     cargs+=(--mode client --connect "tcp/127.0.0.1:$port" --no-multicast-scouting)
+    echo "launch: zenoh tcp/127.0.0.1:$port"
+  elif [ -n "$join" ]; then
+    zargs+=(--connect "$join" --no-multicast-scouting)
+    cargs+=(--mode client --connect "$join" --no-multicast-scouting)
+    echo "launch: zenoh joins $join"
   fi
 }
 

@@ -109,6 +109,16 @@ enum Cmd {
         #[arg(long)]
         imu: bool,
     },
+    /// Magnetometer calibration without MagMaster: fit an ellipsoid to raw samples of a figure-8
+    /// motion (columns mag_x,mag_y,mag_z) and write the firmware's mag_cal.h (hard-iron offset,
+    /// soft-iron matrix).
+    Magcal {
+        /// CSV (header naming mag_x,mag_y,mag_z; extra columns ignored).
+        input: PathBuf,
+        /// The header to write (firmware/sou/mag_cal.h is the default the firmware builds with).
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// SVG plots: raw vs processed per node and axis, amplitude spectra, per-SOU rates.
     Plot {
         #[command(flatten)]
@@ -361,6 +371,11 @@ fn run(cli: Cli) -> Result<()> {
             let q = mocap_fusion::fuse_file(&input, &opts).map_err(|e| anyhow::anyhow!("{e}"))?;
             mocap_fusion::write_quaternions_file(&out, &q).map_err(|e| anyhow::anyhow!("{e}"))?;
             eprintln!("mocap-process: fused {} rows into {}", q.len(), out.display());
+        }
+        Cmd::Magcal { input, output: out } => {
+            let cal = mocap_magcal::fit_file(&input).map_err(|e| anyhow::anyhow!("{e}"))?;
+            std::fs::write(&out, cal.to_c_header()).with_context(|| format!("{}: cannot write", out.display()))?;
+            eprintln!("mocap-process: wrote {} (build the firmware with MAG_CAL={})", out.display(), out.display());
         }
         Cmd::ErrorBudget { body: bp, static_err, dynamic_err } => {
             let b = body(&bp)?;

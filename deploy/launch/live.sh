@@ -1,0 +1,90 @@
+#!/usr/bin/env bash
+# Live chain: sou-bridge → mocap-process stream (smoother) → mocap-process stream (T-pose) → the live
+# Blender feed on mocap/<rig>/pose.
+#
+#   deploy/launch/live.sh [--rig R] [--sim N] [--port GLOB] [--smooth SPEC] [--tpose S] [--watch]
+#                         [--seconds S] [--local|--join EP] [-c FILE.json5] [--logs DIR]
+#
+#   --rig R        rig name (default: this host's name)
+#   --sim N        start sou-sim with N simulated SOUs instead of reading hardware
+#   --port GLOB    the SOUs' serial ports (default: /dev/sou/* if it exists, else the bridge's default
+#                  /dev/ttyUSB* + /dev/ttyACM*)
+#   --smooth SPEC  the smoother (default one-euro:mincutoff=1,beta=0.05)
+#   --tpose S      T-pose calibration over the first S seconds (default 3); `tpose [S]` on command later
+#   --watch        also start sou-watch (a live table of the raw samples) in the foreground log
+#   --seconds S    stop everything after S seconds (default: run until Ctrl-C)
+#   --join EP      join another launch's Zenoh network at EP (e.g. the tcp/127.0.0.1:P a --local
+#                  launch printed): several rigs side by side on one network
+#   --local        isolated loopback setup: bridge on tcp/127.0.0.1:<random port>, the others its
+#                  clients, no multicast scouting (one machine, tests). Default: Zenoh peers with
+#                  multicast scouting (nodes on the LAN find each other).
+#   -c FILE        Zenoh config for every node (deploy/zenoh/*.json5)
+#   --logs DIR     where each node's stdout/stderr go (default: a new /tmp/mocap-live.XXXXXX)
+#
+# Binaries: ${MOCAP_BIN:-<repo>/target/debug}. Stops every node on Ctrl-C, on SIGTERM and as soon as
+# any node dies (exit 1); leaves no process behind.
+set -euo pipefail
+source "$(dirname "$0")/lib.sh"
+
+rig="$(hostname -s 2>/dev/null || hostname)"; sim=0; ports=(); smooth="one-euro:mincutoff=1,beta=0.05"
+tpose=3; watch=0; seconds=0; local_port=""; join=""; config=""; logdir=""
+usage() { awk 'NR>1 && /^#/ { sub(/^# ?/, ""); print; next } NR>1 { exit }' "$0"; }
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --rig) rig="$2"; shift 2 ;;
+    --sim) sim="$2"; shift 2 ;;
+    --port) ports+=(--port "$2"); shift 2 ;;
+    --smooth) smooth="$2"; shift 2 ;;
+    --tpose) tpose="$2"; shift 2 ;;
+    --watch) watch=1; shift ;;
+    --seconds) seconds="$2"; shift 2 ;;
+    --local) local_port=$(( 20000 + RANDOM % 20000 )); shift ;;
+    --join) join="$2"; shift 2 ;;
+    -c|--config) config="$2"; shift 2 ;;
+    --logs) logdir="$2"; shift 2 ;;
+    -h|--help) usage; exit 0 ;;
+    *) echo "live.sh: unknown argument $1" >&2; usage >&2; exit 2 ;;
+  esac
+done
+need_bin sou-bridge sou-watch mocap-process
+[ "$sim" = 0 ] || need_bin sou-sim
+logdir="${logdir:-$(mktemp -d /tmp/mocap-live.XXXXXX)}"; mkdir -p "$logdir"
+zenoh_setup "$config" "$local_port" "$join"
+echo "launch: logs in $logdir"
+
+if [ "$sim" != 0 ]; then
+  start sou-sim "$MOCAP_BIN/sou-sim" --count "$sim" --dir "$logdir/tty" --boot 0.2
+  ports=(--port "$logdir/tty/ttySOU*")
+elif [ ${#ports[@]} -eq 0 ] && [ -d /dev/sou ]; then
+  ports=(--port '/dev/sou/*')
+fi
+
+start sou-bridge "$MOCAP_BIN/sou-bridge" --rig "$rig" "${ports[@]}" "${zargs[@]}"
+wait_up sou-bridge 30 timeout 10 "$MOCAP_BIN/sou-watch" --rig "$rig" --status "${cargs[@]}"
+
+smooth_out="mocap/$rig/smooth"
+start smooth "$MOCAP_BIN/mocap-process" stream --rig "$rig" --output "$smooth_out" --name smooth \
+  --smooth "$smooth" "${cargs[@]}"
+start tpose "$MOCAP_BIN/mocap-process" stream --rig "$rig" --input "$smooth_out/pose" --output "mocap/$rig" \
+  --name tpose --tpose-seconds "$tpose" "${cargs[@]}"
+# mocap-process has no status client (yet): it is up when it logs its control key, i.e. its session
+# is open and its subscriber, publisher and control queryable are declared.
+wait_up smooth 30 grep -q "control $smooth_out/processor/smooth/control" "$logdir/smooth.log"
+wait_up tpose 30 grep -q "control mocap/$rig/processor/tpose/control" "$logdir/tpose.log"
+if [ "$watch" = 1 ]; then
+  start sou-watch "$MOCAP_BIN/sou-watch" --rig "$rig" "${cargs[@]}"
+fi
+
+cat <<MSG
+
+live: rig $rig — raw samples on mocap/$rig/sou/*, smoothed frames on $smooth_out/pose,
+      T-pose-calibrated frames on mocap/$rig/pose (hold a T-pose for the first $tpose s).
+Blender: install the add-on (mocap-export addon-zip -o mocap_live.zip; Edit → Preferences → Add-ons →
+      Install), then 3D Viewport → Sidebar → Mocap: rig "$rig"$( [ -n "$local_port" ] && echo ", endpoint tcp/127.0.0.1:$local_port" ), Connect.
+Recalibrate: hold the T-pose and send \`tpose 3\` to mocap/$rig/processor/tpose/control.
+Bridge status: $MOCAP_BIN/sou-watch --rig $rig --status ${cargs[*]}
+Ctrl-C stops every node.
+MSG
+echo "launch: ready"
+supervise "$seconds"
+stop_all

@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Measures sou-bridge's CPU and memory with simulated SOUs (a proxy for the Pi; see deploy/pi.md).
+#
+#   deploy/launch/measure-bridge.sh [--bin DIR] [--seconds 30] [--rate 26] COUNT...
+#
+# For each COUNT: sou-sim --count COUNT --rate RATE, sou-bridge on its ptys with a local log and one
+# subscriber (sou-watch) on loopback; after 5 s of warm-up, samples /proc/<bridge>/stat (utime+stime)
+# and /proc/<bridge>/status (VmRSS, VmHWM) over SECONDS and prints one line per COUNT:
+#   sous rate cpu_percent_of_one_core rss_kib_end rss_kib_peak lines_per_s
+set -euo pipefail
+repo="$(cd "$(dirname "$0")/../.." && pwd)"
+bin="$repo/target/release"; seconds=30; rate=26; counts=()
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --bin) bin="$2"; shift 2 ;;
+    --seconds) seconds="$2"; shift 2 ;;
+    --rate) rate="$2"; shift 2 ;;
+    -h|--help) awk 'NR>1 && /^#/ { sub(/^# ?/, ""); print; next } NR>1 { exit }' "$0"; exit 0 ;;
+    *) counts+=("$1"); shift ;;
+  esac
+done
+[ ${#counts[@]} -gt 0 ] || counts=(6 12)
+tck=$(getconf CLK_TCK)
+pids=()
+cleanup() { for p in "${pids[@]:-}"; do [ -n "$p" ] && kill -INT "$p" 2>/dev/null || true; done; wait 2>/dev/null || true; }
+trap cleanup EXIT
+echo "sous rate_hz cpu_pct rss_kib rss_peak_kib lines_per_s"
+for n in "${counts[@]}"; do
+  d="$(mktemp -d /tmp/mocap-measure.XXXXXX)"
+  port=$(( 20000 + RANDOM % 20000 ))
+  "$bin/sou-sim" --count "$n" --rate "$rate" --dir "$d" --boot 0.2 > /dev/null 2> "$d/sim.log" & sim=$!
+  "$bin/sou-bridge" --rig measure --port "$d/ttySOU*" --log "$d/table4.log" \
+    --listen "tcp/127.0.0.1:$port" --no-multicast-scouting 2> "$d/bridge.log" & br=$!
+  sleep 1
+  "$bin/sou-watch" --rig measure --connect "tcp/127.0.0.1:$port" --no-multicast-scouting \
+    --mode client --duration $((seconds + 10)) > "$d/watch.json" 2> "$d/watch.log" & w=$!
+  pids=("$w" "$br" "$sim")
+  sleep 5
+  t0=$(awk '{print $14+$15}' "/proc/$br/stat"); l0=$(wc -l < "$d/table4.log"); s0=$(date +%s.%N)
+  sleep "$seconds"
+  t1=$(awk '{print $14+$15}' "/proc/$br/stat"); l1=$(wc -l < "$d/table4.log"); s1=$(date +%s.%N)
+  rss=$(awk '/VmRSS/ {print $2}' "/proc/$br/status"); hwm=$(awk '/VmHWM/ {print $2}' "/proc/$br/status")
+  awk -v n="$n" -v r="$rate" -v t0="$t0" -v t1="$t1" -v s0="$s0" -v s1="$s1" -v tck="$tck" \
+      -v rss="$rss" -v hwm="$hwm" -v l0="$l0" -v l1="$l1" \
+      'BEGIN { dt = s1 - s0; printf "%d %g %.2f %d %d %.0f\n", n, r, 100 * (t1 - t0) / tck / dt, rss, hwm, (l1 - l0) / dt }'
+  kill -INT "$w" "$br" "$sim" 2>/dev/null || true
+  wait "$w" "$br" "$sim" 2>/dev/null || true
+  pids=()
+  rm -rf "$d"
+done
