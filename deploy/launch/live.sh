@@ -75,12 +75,15 @@ if [ "$watch" = 1 ]; then
   start sou-watch "$MOCAP_BIN/sou-watch" --rig "$rig" "${cargs[@]}"
 fi
 
+if [ -n "$local_port" ]; then blender_ep="tcp/127.0.0.1:$local_port"
+elif [ -n "$join" ]; then blender_ep="$join"
+else blender_ep="tcp/<bridge host>:7447 when the bridge runs with -c deploy/zenoh/peer-lan.json5 (port 7447), or tick Multicast"; fi
 cat <<MSG
 
 live: rig $rig — raw samples on mocap/$rig/sou/*, smoothed frames on $smooth_out/pose,
       T-pose-calibrated frames on mocap/$rig/pose (hold a T-pose for the first $tpose s).
 Blender: install the add-on (mocap-export addon-zip -o mocap_live.zip; Edit → Preferences → Add-ons →
-      Install), then 3D Viewport → Sidebar → Mocap: rig "$rig"$( [ -n "$local_port" ] && echo ", endpoint tcp/127.0.0.1:$local_port" ), Connect.
+      Install), then 3D Viewport → Sidebar → Mocap: rig "$rig", Connect = $blender_ep, Connect.
 Recalibrate: hold the T-pose and send \`tpose 3\` to mocap/$rig/processor/tpose/control.
 Bridge status: $MOCAP_BIN/sou-watch --rig $rig --status ${cargs[*]}
 Ctrl-C stops every node.

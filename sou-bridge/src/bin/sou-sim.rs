@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use clap::Parser;
-use sou_bridge::sim::{self, Faults, SimConfig, SimFormat};
+use sou_bridge::sim::{self, Faults, SensorModel, SimConfig, SimFormat};
 
 /// Creates N pseudo-terminal SOUs (DIR/ttySOU0..N-1) streaming a moving body, like real units.
 #[derive(Parser, Debug)]
@@ -33,7 +33,11 @@ struct Cli {
     /// Seconds a unit stays unplugged.
     #[arg(long, default_value_t = 2.0)]
     unplug_for: f64,
-    /// Angle noise per sensor (degrees, standard deviation).
+    /// madgwick: synthetic MPU-9250 data through the firmware's Madgwick filter (realistic noise,
+    /// bias, drift, filter lag); direct: the true orientation plus --noise (for exact comparisons).
+    #[arg(long, value_enum, default_value = "madgwick")]
+    sensor: SensorModel,
+    /// Angle noise per sensor with --sensor direct (degrees, standard deviation).
     #[arg(long, default_value_t = 0.3)]
     noise: f64,
     /// Largest sensor mounting misalignment (degrees).
@@ -74,6 +78,7 @@ fn real_main() -> anyhow::Result<()> {
     c.unplug_every = secs("unplug-every", cli.unplug_every)?;
     c.unplug_for = secs("unplug-for", cli.unplug_for)?;
     c.noise_deg = cli.noise;
+    c.sensor = cli.sensor;
     c.mounting_deg = cli.mounting;
     c.boot = secs("boot", cli.boot)?;
     c.duration = cli.duration.map(|d| secs("duration", d)).transpose()?;

@@ -31,6 +31,17 @@ pub enum SimFormat {
     V2,
 }
 
+/// How a simulated unit turns the true motion into the orientation it prints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SensorModel {
+    /// What the firmware does: synthetic MPU-9250 gyro/accelerometer/magnetometer samples (noise,
+    /// bias, bias drift; `mocap_fusion::ImuSynth`) at 104 Hz through a Madgwick MARG filter
+    /// (`mocap_fusion`, paper mode, f32, β 0.1), started from the first sample's acc/mag orientation.
+    Madgwick,
+    /// The true orientation with Gaussian angle noise (`--noise`): exact, for tests that need truth.
+    Direct,
+}
+
 /// Misbehaviour to inject.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Faults {
@@ -81,6 +92,7 @@ pub struct SimConfig {
     /// Record every valid line written to this file (`<unix_us> <line>`), for tests.
     pub truth: Option<PathBuf>,
     pub body: Body,
+    pub sensor: SensorModel,
 }
 
 impl SimConfig {
@@ -100,6 +112,7 @@ impl SimConfig {
             duration: None,
             truth: None,
             body: Body::table1(),
+            sensor: SensorModel::Madgwick,
         }
     }
 }
@@ -268,6 +281,9 @@ fn unit(
     let mut next_torn = start + Duration::from_secs_f64(g.rng.gen_range(2.0..6.0));
     let unplug_slot = config.unplug_every.mul_f64(1.0 + index as f64);
     let mut next_unplug = start + unplug_slot;
+    let mut fusion: Vec<Option<FusedSensor>> = (0..2)
+        .map(|k| (config.sensor == SensorModel::Madgwick && k < nodes.len()).then(|| FusedSensor::new(config.seed ^ ((index as u64) << 8) ^ k as u64)))
+        .collect();
     let mut next_line = boot(&mut pty, &sou, config, &mut rep) + Duration::from_secs_f64(g.rng.gen_range(0.0..period));
     let mut calibrating = true;
     loop {
@@ -320,7 +336,14 @@ fn unit(
         let t = start.elapsed().as_secs_f64();
         let world = motion.world(t);
         let q: Vec<Option<Rot>> = (0..2)
-            .map(|k| nodes.get(k).map(|&i| world[i] * mount[k] * g.small_rotation(config.noise_deg)))
+            .map(|k| {
+                let i = *nodes.get(k)?;
+                let truth = world[i] * mount[k];
+                Some(match &mut fusion[k] {
+                    Some(f) => f.advance(motion, i, &mount[k], t),
+                    None => truth * g.small_rotation(config.noise_deg),
+                })
+            })
             .collect();
         let line = match config.format {
             SimFormat::V1 => {
@@ -360,6 +383,54 @@ fn unit(
         }
     }
     rep
+}
+
+/// One simulated MPU-9250 and the firmware's Madgwick filter fed from it.
+struct FusedSensor {
+    synth: mocap_fusion::ImuSynth,
+    filter: Option<mocap_fusion::Madgwick<f32>>,
+    /// Motion time of the last IMU sample, and the true orientation then.
+    last: Option<(f64, mocap_fusion::Quat<f64>)>,
+}
+
+/// The IMU sample rate of a simulated unit (the MPU-9250's data-ready rate in the firmware).
+const IMU_HZ: f64 = 104.0;
+
+fn to_fq(q: &Rot) -> mocap_fusion::Quat<f64> {
+    mocap_fusion::Quat::new(q.w, q.i, q.j, q.k)
+}
+
+impl FusedSensor {
+    fn new(seed: u64) -> Self {
+        FusedSensor { synth: mocap_fusion::ImuSynth::new(mocap_fusion::SynthConfig::mpu9250(), seed), filter: None, last: None }
+    }
+
+    /// Runs the IMU and the filter up to motion time `t`; returns the filter's orientation.
+    fn advance(&mut self, motion: &Motion, node: usize, mount: &Rot, t: f64) -> Rot {
+        let truth_at = |t: f64| to_fq(&(motion.world(t)[node] * mount));
+        let step = 1.0 / IMU_HZ;
+        let (mut t0, mut q0) = self.last.unwrap_or((t - step, truth_at(t - step)));
+        while t0 + step <= t + 1e-9 {
+            let t1 = t0 + step;
+            let q1 = truth_at(t1);
+            let raw = self.synth.sample(q0, q1, step);
+            let f32v = |v: [f64; 3]| [v[0] as f32, v[1] as f32, v[2] as f32];
+            match &mut self.filter {
+                None => {
+                    let start = mocap_fusion::from_acc_mag(raw.acc, raw.mag).unwrap_or(q1);
+                    self.filter = Some(mocap_fusion::Madgwick::with_quaternion(0.1f32, mocap_fusion::Mode::Paper, start.cast::<f32>()));
+                }
+                Some(f) => {
+                    f.update_marg(f32v(raw.gyr), f32v(raw.acc), f32v(raw.mag), step as f32);
+                }
+            }
+            t0 = t1;
+            q0 = q1;
+        }
+        self.last = Some((t0, q0));
+        let q = self.filter.as_ref().map(|f| f.quaternion().cast::<f64>()).unwrap_or(q0);
+        mocap_body::rotation::from_wxyz([q.w, q.x, q.y, q.z]).unwrap_or_else(Rot::identity)
+    }
 }
 
 /// A Nano's start-up: diagnostics, then a pause (its calibration). Returns when lines may start.

@@ -184,8 +184,15 @@ async fn only_authorised_nodes_subscribe_and_only_the_bridge_publishes_raw() {
     for bad in [&b"forged-by-intruder"[..], b"forged-raw-by-watch", b"forged-pose-by-watch", b"forged-raw-by-processor"] {
         assert!(!has_payload(&seen, bad), "a refused put reached the recorder: {}", String::from_utf8_lossy(bad));
     }
-    assert_eq!(raw_count(&intruder_seen, rig), 0, "the intruder (not in the ACL) received raw samples");
-    assert!(intruder_seen.lock().unwrap().is_empty(), "the intruder received something: {:?}", intruder_seen.lock().unwrap().keys().collect::<Vec<_>>());
+    // The intruder's own puts reach its own subscriber locally (same session); nothing else may.
+    let from_network: Vec<(String, usize)> = intruder_seen
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.iter().filter(|p| p.as_slice() != b"forged-by-intruder").count()))
+        .filter(|(_, n)| *n > 0)
+        .collect();
+    assert!(from_network.is_empty(), "the intruder (not in the ACL) received samples: {from_network:?}");
     assert!(intruder_status.is_none(), "the intruder's status query was answered");
     for (what, _s, seen) in &refused_sessions {
         assert!(seen.lock().unwrap().is_empty(), "{what}: an unauthorised session received samples");
