@@ -10,3 +10,5 @@ mod reference;
 mod summary;
 #[path = "suite/truth.rs"]
 mod truth;
+#[path = "suite/fusion_cli.rs"]
+mod fusion_cli;
