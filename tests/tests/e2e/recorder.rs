@@ -141,6 +141,10 @@ async fn late_start_remote_control_two_recorders_kill9_and_repair() {
     tokio::time::sleep(Duration::from_secs(2)).await;
     let (ok, r) = run(c(&["--recorder", "lap", "mark", "jump", "now"]));
     assert!(ok, "{r}");
+    // Undecodable payloads on a sample key are counted, logged and not written.
+    for junk in [&b"\x01\x02garbage"[..], &b""[..], &[0xffu8; 40][..]] {
+        session.put(keys::sou(rig, "N9"), junk.to_vec()).await.unwrap();
+    }
     tokio::time::sleep(Duration::from_secs(2)).await;
     let (ok, r) = run(c(&["--recorder", "lap", "stop"]));
     assert!(ok, "stop failed: {r}");
@@ -154,6 +158,7 @@ async fn late_start_remote_control_two_recorders_kill9_and_repair() {
     let meta = session_json(&s1);
     assert_eq!(meta["status"], "stopped");
     assert_eq!(meta["annotations"][0]["text"], "jump now");
+    assert_eq!(meta["undecodable"], 3, "{meta}");
     assert_eq!(meta["sous"], serde_json::json!(["N0", "N1", "N2"]));
     for s in meta["streams"].as_array().unwrap() {
         let sou = s["sou"].as_str().unwrap();
