@@ -28,6 +28,9 @@ class Link:
         self.session = self.sub = None
         self.received = self.applied = self.bad = self.stale = self.dropped = 0
         self.last = None  # (epoch, seq)
+        self.last_frame = None  # the newest frame applied
+        # (wall clock s when applied, frame t_us, seq) of recent applied frames: end-to-end latency
+        self.apply_log = collections.deque(maxlen=100000)
         self.last_error = None
         self.recording = False
         self.rec_t0 = None
@@ -97,6 +100,10 @@ class Link:
                     self.rec_t0 = f["t_us"]
                 frame = self.rec_start + (f["t_us"] - self.rec_t0) * self.rec_fps / 1e6
             self.driver.apply(dict(f["joints"]), frame)
+        now = time.time()
+        for f in todo:
+            self.apply_log.append((now, f["t_us"], f["seq"]))
+        self.last_frame = todo[-1]
         self.applied += len(todo)
         self.last_apply_s = time.monotonic()
         return len(todo)

@@ -1,6 +1,7 @@
 //! End-to-end tests: the real binaries, real pseudo-terminals, real Zenoh sessions on loopback, and
 //! (as root) real network namespaces with injected packet loss. One test binary, a module per area.
 
+mod blender;
 mod bridge;
 mod recorder;
 mod stream;
