@@ -48,14 +48,15 @@ fi
 
 # Reference implementations the tests compare against.
 ref_venv="$venvs/ref"
-if ! "$ref_venv/bin/python" -c "import ahrs, numpy, scipy" >/dev/null 2>&1; then
-  echo "install-test-deps: ahrs==0.4.0, numpy, scipy into $ref_venv"
+if ! "$ref_venv/bin/python" -c "import ahrs, numpy, scipy, bvh" >/dev/null 2>&1; then
+  echo "install-test-deps: ahrs==0.4.0, numpy, scipy, bvh==0.3 into $ref_venv"
   "$py" -m venv "$ref_venv"
-  "$ref_venv/bin/pip" install -q --disable-pip-version-check ahrs==0.4.0 numpy scipy
+  "$ref_venv/bin/pip" install -q --disable-pip-version-check ahrs==0.4.0 numpy scipy bvh==0.3
 fi
 
 env_lines="export MOCAP_BPY_PYTHON=$bpy_venv/bin/python
-export AHRS_PYTHON=$ref_venv/bin/python"
+export AHRS_PYTHON=$ref_venv/bin/python
+export MOCAP_REF_PYTHON=$ref_venv/bin/python"
 echo "$env_lines"
 [ -n "$env_file" ] && echo "$env_lines" > "$env_file"
 exit 0

@@ -686,3 +686,59 @@ fn blender_binary_script_render_and_addon() {
     let _ = publisher.wait();
     ok(&o);
 }
+
+/// A Python with PyPI's `bvh` reader: $MOCAP_REF_PYTHON (deploy/install-test-deps.sh makes one).
+fn bvh_reader_python() -> Option<PathBuf> {
+    let p = PathBuf::from(std::env::var_os("MOCAP_REF_PYTHON")?);
+    imports(&p, "bvh").then_some(p)
+}
+
+#[test]
+fn another_bvh_reader_agrees() {
+    let Some(py) = bvh_reader_python() else {
+        eprintln!("SKIP another_bvh_reader_agrees: set MOCAP_REF_PYTHON to a Python with `bvh` (pip install bvh==0.3)");
+        return;
+    };
+    let d = work("bvh-reader");
+    let n = 40;
+    let f = fixture(&d, n, 60.0);
+    let out = d.join("out.bvh");
+    ok(&cli(&[&"bvh", &f.csv, &"-o", &out, &"--fps", &"60", &"--joint-names", &"nodes"]));
+    let o = python(&py, &py_dir().join("read_bvh_pypi.py"), &[&out]);
+    ok(&o);
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(r["frames"].as_u64(), Some(n as u64), "the reader sees every frame");
+    assert!((r["frame_time"].as_f64().unwrap() - 1.0 / 60.0).abs() < 1e-9);
+    let body = Body::table1();
+    // Our body frame (x forward, y left, z up) in BVH axes: X = left, Y = up, Z = forward.
+    let m = nalgebra::Matrix3::new(0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0);
+    let axis = |c: &str| match c {
+        "Xrotation" => nalgebra::Vector3::x_axis(),
+        "Yrotation" => nalgebra::Vector3::y_axis(),
+        _ => nalgebra::Vector3::z_axis(),
+    };
+    let mut worst: f64 = 0.0;
+    let joints = r["joints"].as_array().unwrap();
+    for node in body.nodes() {
+        let j = joints.iter().find(|j| j["name"] == node.id.as_str()).unwrap_or_else(|| panic!("{} missing", node.id));
+        let ch: Vec<&str> = j["channels"].as_array().unwrap().iter().map(|c| c.as_str().unwrap()).collect();
+        let rot_ch: Vec<(usize, &str)> = ch.iter().enumerate().filter(|(_, c)| c.ends_with("rotation")).map(|(i, c)| (i, *c)).collect();
+        assert_eq!(rot_ch.iter().map(|(_, c)| *c).collect::<Vec<_>>(), ["Zrotation", "Xrotation", "Yrotation"], "{}", node.id);
+        for k in 0..n {
+            let vals = &j["values"][k];
+            // R = R_first · R_second · R_third, in the channel order the file declares.
+            let mut rr = nalgebra::UnitQuaternion::identity();
+            for (i, c) in &rot_ch {
+                rr *= nalgebra::UnitQuaternion::from_axis_angle(&axis(c), vals[*i].as_f64().unwrap().to_radians());
+            }
+            let want_body = motion(k, n)[node.id.as_str()].to_rotation_matrix().into_inner();
+            let want = m * want_body * m.transpose();
+            let got = rr.to_rotation_matrix().into_inner();
+            let err = nalgebra::Rotation3::from_matrix_unchecked(got.transpose() * want).angle().to_degrees();
+            worst = worst.max(err);
+        }
+    }
+    // The CSV carries 7-decimal quaternions and the BVH 6-decimal angles.
+    assert!(worst < 0.01, "PyPI bvh reads rotations {worst:.5}° away from ours");
+    eprintln!("another_bvh_reader_agrees: {} joints × {n} frames, worst {worst:.6}°", joints.len());
+}
