@@ -137,6 +137,27 @@ pub async fn loopback_session() -> (zenoh::Session, String) {
     (s, loc)
 }
 
+/// Collects every payload of type `T` published on `key`, in arrival order (undecodable ones are
+/// dropped; compare counts to catch them).
+pub async fn collect<T: mocap_wire::Payload + Send + 'static>(
+    session: &zenoh::Session,
+    key: &str,
+) -> std::sync::Arc<std::sync::Mutex<Vec<T>>> {
+    let got = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let g = got.clone();
+    session
+        .declare_subscriber(key.to_string())
+        .callback(move |s| {
+            if let Ok(x) = mocap_wire::decode::<T>(&s.payload().to_bytes()) {
+                g.lock().unwrap_or_else(|p| p.into_inner()).push(x);
+            }
+        })
+        .background()
+        .await
+        .expect("subscriber");
+    got
+}
+
 /// Queries `key` once and returns the first reply's payload as JSON (None if nobody answered).
 pub async fn query_json(session: &zenoh::Session, key: &str, payload: Option<&str>) -> Option<serde_json::Value> {
     let mut get = session.get(key).timeout(Duration::from_secs(2));

@@ -5,11 +5,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use mocap_tests::{bin, eventually, loopback_session, query_json, Proc};
-use mocap_wire::{decode, keys, PoseFrame};
+use mocap_tests::{bin, collect, eventually, loopback_session, query_json, Proc};
+use mocap_wire::{keys, PoseFrame};
 
 fn workspace() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
@@ -57,18 +56,7 @@ async fn addon_follows_a_live_stream_processor() {
 
     let (session, loc) = loopback_session().await;
     let rig = "blend1";
-    let frames: Arc<Mutex<Vec<PoseFrame>>> = Default::default();
-    let f2 = frames.clone();
-    session
-        .declare_subscriber(keys::pose(rig))
-        .callback(move |s| {
-            if let Ok(f) = decode::<PoseFrame>(&s.payload().to_bytes()) {
-                f2.lock().unwrap().push(f);
-            }
-        })
-        .background()
-        .await
-        .unwrap();
+    let frames = collect::<PoseFrame>(&session, &keys::pose(rig)).await;
     let z = ["--connect", loc.as_str(), "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
     let glob = format!("{}/ttySOU*", d.display());
     let mut a = vec!["--rig", rig, "--port", &glob, "--rescan", "0.2"];

@@ -1,13 +1,12 @@
 //! sou-sim → sou-bridge → mocap-process stream (two chained: T-pose, then smoother) → a subscriber
 //! that compares every frame with the simulator's known joint motion.
 
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use mocap_body::rotation::from_wxyz;
 use mocap_body::Body;
-use mocap_tests::{eventually, loopback_session, query_json, Proc};
-use mocap_wire::{decode, keys, PoseFrame};
+use mocap_tests::{collect, eventually, loopback_session, query_json, Proc};
+use mocap_wire::{keys, PoseFrame};
 use sou_bridge::sim::motion::Motion;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -16,19 +15,8 @@ async fn chained_stream_processors_recover_the_joint_motion() {
     let d = dir.path();
     let (session, loc) = loopback_session().await;
     let rig = "live1";
-    let frames: Arc<Mutex<Vec<PoseFrame>>> = Default::default();
-    let f2 = frames.clone();
     let final_prefix = format!("mocap/{rig}/final");
-    session
-        .declare_subscriber(keys::pose_under(&final_prefix))
-        .callback(move |s| {
-            if let Ok(f) = decode::<PoseFrame>(&s.payload().to_bytes()) {
-                f2.lock().unwrap().push(f);
-            }
-        })
-        .background()
-        .await
-        .unwrap();
+    let frames = collect::<PoseFrame>(&session, &keys::pose_under(&final_prefix)).await;
     let z = ["--connect", loc.as_str(), "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
     let glob = format!("{}/ttySOU*", d.display());
     let mut args = vec!["--rig", rig, "--port", &glob, "--rescan", "0.2"];
