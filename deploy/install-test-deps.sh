@@ -19,6 +19,7 @@ apt_pkgs=(
   gcc-avr avr-libc arduino-core-avr binutils-avr   # firmware build
   simavr libsimavr-dev libelf-dev pkg-config       # firmware in the loop
   g++ make                   # firmware host tests
+  blender libegl-mesa0 libgl1-mesa-dri             # Blender 3.4 (Debian) for the exporter's 3.4 checks
 )
 missing=()
 for p in "${apt_pkgs[@]}"; do
@@ -54,9 +55,17 @@ if ! "$ref_venv/bin/python" -c "import ahrs, numpy, scipy, bvh" >/dev/null 2>&1;
   "$ref_venv/bin/pip" install -q --disable-pip-version-check ahrs==0.4.0 numpy scipy bvh==0.3
 fi
 
+# Blender 3.4's own Python (3.10) imports the abi3 zenoh wheel from a folder holding only it.
+zenoh_path="$venvs/zenoh-path"
+mkdir -p "$zenoh_path"
+ln -sfn "$("$bpy_venv/bin/python" -c 'import zenoh, os; print(os.path.dirname(zenoh.__file__))')" "$zenoh_path/zenoh"
+
 env_lines="export MOCAP_BPY_PYTHON=$bpy_venv/bin/python
 export AHRS_PYTHON=$ref_venv/bin/python
-export MOCAP_REF_PYTHON=$ref_venv/bin/python"
+export MOCAP_REF_PYTHON=$ref_venv/bin/python
+export PYTHONPATH=$zenoh_path"
+command -v blender >/dev/null && env_lines="$env_lines
+export MOCAP_BLENDER=$(command -v blender)"
 echo "$env_lines"
 [ -n "$env_file" ] && echo "$env_lines" > "$env_file"
 exit 0
