@@ -67,10 +67,9 @@ start smooth "$MOCAP_BIN/mocap-process" stream --rig "$rig" --output "$smooth_ou
   --smooth "$smooth" "${cargs[@]}"
 start tpose "$MOCAP_BIN/mocap-process" stream --rig "$rig" --input "$smooth_out/pose" --output "mocap/$rig" \
   --name tpose --tpose-seconds "$tpose" "${cargs[@]}"
-# mocap-process has no status client (yet): it is up when it logs its control key, i.e. its session
-# is open and its subscriber, publisher and control queryable are declared.
-wait_up smooth 30 grep -q "control $smooth_out/processor/smooth/control" "$logdir/smooth.log"
-wait_up tpose 30 grep -q "control mocap/$rig/processor/tpose/control" "$logdir/tpose.log"
+# A processor is up when its control queryable answers `status`.
+wait_up smooth 30 timeout 10 "$MOCAP_BIN/sou-watch" --query "$smooth_out/processor/smooth/control" --payload status "${cargs[@]}"
+wait_up tpose 30 timeout 10 "$MOCAP_BIN/sou-watch" --query "mocap/$rig/processor/tpose/control" --payload status "${cargs[@]}"
 if [ "$watch" = 1 ]; then
   start sou-watch "$MOCAP_BIN/sou-watch" --rig "$rig" "${cargs[@]}"
 fi
@@ -84,7 +83,8 @@ live: rig $rig — raw samples on mocap/$rig/sou/*, smoothed frames on $smooth_o
       T-pose-calibrated frames on mocap/$rig/pose (hold a T-pose for the first $tpose s).
 Blender: install the add-on (mocap-export addon-zip -o mocap_live.zip; Edit → Preferences → Add-ons →
       Install), then 3D Viewport → Sidebar → Mocap: rig "$rig", Connect = $blender_ep, Connect.
-Recalibrate: hold the T-pose and send \`tpose 3\` to mocap/$rig/processor/tpose/control.
+Recalibrate: hold the T-pose, then
+      $MOCAP_BIN/sou-watch --query mocap/$rig/processor/tpose/control --payload "tpose 3" ${cargs[*]}
 Bridge status: $MOCAP_BIN/sou-watch --rig $rig --status ${cargs[*]}
 Ctrl-C stops every node.
 MSG

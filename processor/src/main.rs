@@ -355,7 +355,7 @@ fn run(cli: Cli) -> Result<()> {
             let rt = tokio::runtime::Runtime::new()?;
             rt.block_on(async {
                 let shutdown = mocap_node::shutdown_token()?;
-                let session = zenoh.open().await?;
+                let session = zenoh.open_until(&shutdown).await?;
                 let r = mocap_process::live::run(config, streamer, session.clone(), shutdown).await;
                 let _ = session.close().await;
                 r

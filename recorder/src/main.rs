@@ -104,7 +104,7 @@ async fn async_main(cmd: Cmd) -> anyhow::Result<()> {
                 gap_grace: Duration::from_secs(1),
             };
             let shutdown = mocap_node::shutdown_token()?;
-            let session = zenoh.open().await?;
+            let session = zenoh.open_until(&shutdown).await?;
             let stopped = mocap_record::run(config, session.clone(), shutdown).await;
             let _ = session.close().await;
             for s in stopped? {

@@ -68,7 +68,7 @@ async fn real_main() -> anyhow::Result<()> {
     config.rescan = secs("rescan", cli.rescan)?.max(Duration::from_millis(50));
     config.silence = secs("silence", cli.silence)?;
     let shutdown = mocap_node::shutdown_token()?;
-    let session = cli.zenoh.open().await?;
+    let session = cli.zenoh.open_until(&shutdown).await?;
     let result = sou_bridge::run(config, session.clone(), shutdown).await;
     let _ = session.close().await;
     result

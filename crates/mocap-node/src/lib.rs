@@ -73,6 +73,15 @@ impl ZenohArgs {
         let config = self.to_config()?;
         zenoh::open(config).await.map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))
     }
+
+    /// Opens the Zenoh session unless `shutdown` comes first (a client config may retry its
+    /// router for ever; a signal must still stop the node).
+    pub async fn open_until(&self, shutdown: &CancellationToken) -> anyhow::Result<zenoh::Session> {
+        tokio::select! {
+            s = self.open() => s,
+            _ = shutdown.cancelled() => anyhow::bail!("stopped before the Zenoh session opened"),
+        }
+    }
 }
 
 /// Logs to stderr; the level comes from `RUST_LOG` (default `info`, Zenoh itself at `warn`).

@@ -22,6 +22,12 @@ struct Cli {
     /// Send a control command to the bridge (e.g. "reset N1", "reset all") and exit.
     #[arg(long, value_name = "COMMAND")]
     control: Option<String>,
+    /// Query any key (e.g. a processor's <prefix>/processor/<name>/control), print the replies, exit.
+    #[arg(long, value_name = "KEY", conflicts_with_all = ["status", "control"])]
+    query: Option<String>,
+    /// The payload of --query (e.g. "status").
+    #[arg(long, requires = "query")]
+    payload: Option<String>,
     /// Stop after this many seconds and print a JSON summary.
     #[arg(long)]
     duration: Option<f64>,
@@ -83,14 +89,17 @@ fn main() -> std::process::ExitCode {
 async fn real_main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     mocap_node::init_tracing();
-    let session = cli.zenoh.open().await?;
+    let shutdown = mocap_node::shutdown_token()?;
+    let session = cli.zenoh.open_until(&shutdown).await?;
+    if let Some(key) = &cli.query {
+        return query(&session, key, cli.payload.as_deref()).await;
+    }
     if cli.status {
         return query(&session, &keys::bridge_status(&cli.rig), None).await;
     }
     if let Some(cmd) = &cli.control {
         return query(&session, &keys::bridge_control(&cli.rig), Some(cmd)).await;
     }
-    let shutdown = mocap_node::shutdown_token()?;
     let sub = session
         .declare_subscriber(keys::sou_all(&cli.rig))
         .await

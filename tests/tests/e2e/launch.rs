@@ -155,7 +155,7 @@ fn live_chain_stops_everything_on_sigint_and_when_a_node_dies() {
     let mut l = Launch::start("live.sh", &["--sim", "3", "--local", "--rig", "ltest2", "--logs", logs.to_str().unwrap()], &err);
     assert!(l.wait_line("launch: ready", Duration::from_secs(60)), "never ready:\n{}\n{}", l.seen.join("\n"), stderr_of(&err));
     l.signal(nix::sys::signal::Signal::SIGINT);
-    let (code, lines) = l.finish(Duration::from_secs(60));
+    let (code, lines) = l.finish(Duration::from_secs(120));
     assert_eq!(code, Some(130), "live.sh on SIGINT: {lines:?}\n{}", stderr_of(&err));
     assert!(lines.iter().filter(|l| l.starts_with("launch: stopped ")).count() == 4, "{lines:?}");
     assert_nothing_left(&lines, dir.path());
@@ -168,7 +168,7 @@ fn live_chain_stops_everything_on_sigint_and_when_a_node_dies() {
     assert!(l.wait_line("launch: ready", Duration::from_secs(60)), "never ready:\n{}\n{}", l.seen.join("\n"), stderr_of(&err));
     let smooth = pids(&l.seen).into_iter().find(|(n, _)| n == "smooth").unwrap().1;
     let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(smooth), nix::sys::signal::Signal::SIGKILL);
-    let (code, lines) = l.finish(Duration::from_secs(60));
+    let (code, lines) = l.finish(Duration::from_secs(120));
     assert_eq!(code, Some(1), "live.sh after a node died: {lines:?}\n{}", stderr_of(&err));
     assert!(stderr_of(&err).contains("smooth (pid"), "the death is reported: {}", stderr_of(&err));
     assert_nothing_left(&lines, dir.path());

@@ -3,5 +3,7 @@
 
 mod blender;
 mod bridge;
+mod launch;
 mod recorder;
+mod secure;
 mod stream;
