@@ -189,9 +189,8 @@ impl Stream {
         self.lost.sort_by_key(|r| r.from);
         // Advance the watermark over lost seqs.
         loop {
-            if self.ahead.remove(&self.next) {
-                self.next += 1;
-            } else if self.is_lost(self.next) && self.end.is_none_or(|e| self.next <= e) {
+            let received = self.ahead.remove(&self.next);
+            if received || (self.is_lost(self.next) && self.end.is_none_or(|e| self.next <= e)) {
                 self.next += 1;
             } else {
                 break;

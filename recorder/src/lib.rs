@@ -58,16 +58,19 @@ pub struct Stopped {
 }
 
 enum WriterMsg {
-    Sample { key: String, rig: String, sample: SouSample, payload: Vec<u8> },
+    Sample { key: String, rig: String, sample: Box<SouSample>, payload: Vec<u8> },
     Finish(std::sync::mpsc::SyncSender<anyhow::Result<()>>),
 }
+
+/// A bridge's epoch and each SOU's next sequence number, from its status.
+type Snapshot = (u64, BTreeMap<String, u64>);
 
 struct Active {
     dir: PathBuf,
     meta: SessionMeta,
     streams: BTreeMap<StreamId, Stream>,
     /// Per rig: the bridge's epoch and each SOU's next seq at the start, if the bridge answered.
-    start_snapshot: BTreeMap<String, Option<(u64, BTreeMap<String, u64>)>>,
+    start_snapshot: BTreeMap<String, Option<Snapshot>>,
     writer: std::sync::mpsc::SyncSender<WriterMsg>,
     writer_thread: Option<std::thread::JoinHandle<()>>,
     /// The writer's first error: the session is being failed.
@@ -244,7 +247,7 @@ fn accept(a: &mut Active, key: &str, sample: SouSample, payload: Vec<u8>) {
     }
     let stream = a.streams.get_mut(&id).expect("inserted above");
     if let Offer::Record { .. } = stream.offer(sample.seq, sample.t_us, Instant::now()) {
-        let _ = a.writer.send(WriterMsg::Sample { key: key.to_string(), rig, sample, payload });
+        let _ = a.writer.send(WriterMsg::Sample { key: key.to_string(), rig, sample: Box::new(sample), payload });
     }
 }
 
@@ -324,7 +327,7 @@ async fn bridge_status(session: &zenoh::Session, rig: &str) -> Option<serde_json
     serde_json::from_slice(&reply.result().ok()?.payload().to_bytes()).ok()
 }
 
-fn snapshot_of(status: &serde_json::Value) -> Option<(u64, BTreeMap<String, u64>)> {
+fn snapshot_of(status: &serde_json::Value) -> Option<Snapshot> {
     let epoch = status["epoch"].as_u64()?;
     let next = status["sous"]
         .as_array()?

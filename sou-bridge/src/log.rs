@@ -117,6 +117,7 @@ pub fn start(path: &Path, hub: Arc<Hub>) -> anyhow::Result<(LogSender, std::thre
 }
 
 #[cfg(test)]
+#[allow(clippy::approx_constant, reason = "0.70711 is a five-decimal wire value, not an approximation of 1/√2")]
 mod tests {
     use super::*;
     use mocap_wire::line::{format_v2, parse_line};

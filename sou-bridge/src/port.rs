@@ -79,6 +79,7 @@ impl Warn {
 }
 
 /// Runs one port until shutdown (or, for a glob match, until its path is gone).
+#[allow(clippy::too_many_arguments, reason = "one task's whole context, passed once at spawn")]
 pub async fn run_port(
     path: PathBuf,
     origin: Origin,

@@ -76,7 +76,7 @@ pub fn start(
                 hub.publish_overflow();
             } else {
                 count += 1;
-                if count % 64 == 0 {
+                if count.is_multiple_of(64) {
                     hub.published(64);
                 }
             }

@@ -146,6 +146,7 @@ impl Decoder for SouLineCodec {
 }
 
 #[cfg(test)]
+#[allow(clippy::approx_constant, reason = "0.70711 is a five-decimal wire value, not an approximation of 1/√2")]
 mod tests {
     use super::*;
     use crate::line::format_v2;

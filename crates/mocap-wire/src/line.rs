@@ -325,6 +325,7 @@ pub fn format_v2(sou: &str, seq: u32, t_us: u32, mag_flags: u8, q: [Option<[f64;
 }
 
 #[cfg(test)]
+#[allow(clippy::approx_constant, reason = "0.70711 is a five-decimal wire value, not an approximation of 1/√2")]
 mod tests {
     use super::*;
 

@@ -66,11 +66,12 @@ impl Payload for SouSample {
         }
         for (k, n) in self.nodes.iter().enumerate() {
             match n {
-                Some(Orientation::SouEuler { yaw, pitch, roll }) => {
-                    if !(0.0..=360.0).contains(yaw) || !(-90.0..=90.0).contains(pitch) || !(-180.0..=180.0).contains(roll) {
-                        return Err(format!("nodes[{k}]: angles ({yaw}, {pitch}, {roll}) out of range"));
-                    }
+                Some(Orientation::SouEuler { yaw, pitch, roll })
+                    if !(0.0..=360.0).contains(yaw) || !(-90.0..=90.0).contains(pitch) || !(-180.0..=180.0).contains(roll) =>
+                {
+                    return Err(format!("nodes[{k}]: angles ({yaw}, {pitch}, {roll}) out of range"));
                 }
+                Some(Orientation::SouEuler { .. }) => {}
                 Some(Orientation::Quat { w, x, y, z }) => {
                     let n = (w * w + x * x + y * y + z * z).sqrt();
                     if !n.is_finite() || (n - 1.0).abs() > 0.01 {
