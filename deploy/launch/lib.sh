@@ -15,6 +15,14 @@ zargs=()          # Zenoh flags for the bridge
 cargs=()          # Zenoh flags for every other node
 stopping=0
 
+# nap SECONDS: a sleep that a signal interrupts at once. A foreground `sleep` would defer the INT/TERM
+# trap until it ends, and since the signal reaches only this script (not the sleep), bash may treat
+# it as handled by the child and drop it; `wait` on a background sleep runs the trap immediately.
+nap() {
+  sleep "$1" &
+  wait $! 2>/dev/null || true
+}
+
 need_bin() {
   local b
   for b in "$@"; do
@@ -61,7 +69,7 @@ wait_up() {
       tail -n 20 "$logdir/$name.log" >&2
       return 1
     fi
-    sleep 0.3
+    nap 0.3
   done
 }
 
@@ -112,7 +120,7 @@ supervise() {
     if [ "$secs" != 0 ] && [ $(( $(date +%s) - start_s )) -ge "$secs" ]; then
       return 0
     fi
-    sleep 0.5
+    nap 0.5
   done
 }
 
