@@ -308,16 +308,37 @@ fn counts(a: &Active) -> Vec<StreamCounts> {
         .collect()
 }
 
-/// Picks a session directory name that does not exist yet (never overwrite a session).
-fn fresh_dir(out: &Path, name: &str) -> (String, PathBuf) {
-    let mut n = 1;
-    loop {
+/// Creates a session directory whose name does not exist yet (never overwrite a session):
+/// `name`, then `name-2`, `name-3`… Any error other than "exists" (permission denied, read-only or
+/// full disk, not a directory) is returned, naming the path.
+fn fresh_dir(out: &Path, name: &str) -> anyhow::Result<(String, PathBuf)> {
+    for n in 1..=10_000 {
         let candidate = if n == 1 { name.to_string() } else { format!("{name}-{n}") };
         let dir = out.join(&candidate);
-        if std::fs::create_dir(&dir).is_ok() {
-            return (candidate, dir);
+        match std::fs::create_dir(&dir) {
+            Ok(()) => return Ok((candidate, dir)),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(anyhow::anyhow!("cannot create the session directory {}: {e}", dir.display())),
         }
-        n += 1;
+    }
+    anyhow::bail!("{}: 10000 sessions named {name:?} already exist", out.display())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn session_dirs_are_never_reused_and_errors_are_named() {
+        let d = tempfile::tempdir().unwrap();
+        assert_eq!(fresh_dir(d.path(), "walk").unwrap().0, "walk");
+        assert_eq!(fresh_dir(d.path(), "walk").unwrap().0, "walk-2");
+        assert_eq!(fresh_dir(d.path(), "walk").unwrap().0, "walk-3");
+        // A file where the output directory should be: a clear error, not a retry loop.
+        let file = d.path().join("not-a-dir");
+        std::fs::write(&file, "x").unwrap();
+        let e = fresh_dir(&file, "walk").unwrap_err().to_string();
+        assert!(e.contains("not-a-dir") && e.contains("cannot create"), "{e}");
     }
 }
 
@@ -357,7 +378,10 @@ async fn start(state: &Shared, config: &RecorderConfig, session: &zenoh::Session
         snapshot.insert(rig.clone(), st.as_ref().and_then(snapshot_of));
         bridge.insert(rig.clone(), st.unwrap_or(serde_json::Value::Null));
     }
-    let (actual, dir) = fresh_dir(&config.out, name);
+    let (actual, dir) = match fresh_dir(&config.out, name) {
+        Ok(x) => x,
+        Err(e) => return json!({"ok": false, "error": format!("{e:#}")}),
+    };
     let rig_count = rigs.len().max(1);
     let mut writer = match SessionWriter::create(&dir, rig_count) {
         Ok(w) => w,

@@ -320,3 +320,29 @@ async fn lossy_link_with_blackout_loses_nothing() {
     assert_lossless(&s, &log);
     drop(rec);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unwritable_output_directory_is_a_clear_error() {
+    if let Some(why) = root_test_unavailable(&["mount"]) {
+        println!("SKIPPED an_unwritable_output_directory_is_a_clear_error: {why}");
+        return;
+    }
+    // Root ignores file modes, so a read-only mount stands in for "permission denied".
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ro = d.join("ro");
+    std::fs::create_dir(&ro).unwrap();
+    sh(&["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", ro.to_str().unwrap()]);
+    let (_session, loc) = loopback_session().await;
+    let mut rec = Proc::start(
+        "mocap-record",
+        &["run", "--out", ro.to_str().unwrap(), "--rig", "ro1", "--name", "walk", "--connect", &loc, "--listen", "tcp/127.0.0.1:0",
+          "--no-multicast-scouting"],
+        d,
+    );
+    let (ok, _) = rec.wait_output(Duration::from_secs(30));
+    let err = rec.stderr_text();
+    let _ = std::process::Command::new("umount").arg(&ro).output();
+    assert!(!ok, "the recorder should refuse to start: {err}");
+    assert!(err.contains("cannot create the session directory") && err.contains("Read-only"), "{err}");
+}
