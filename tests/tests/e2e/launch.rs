@@ -86,11 +86,37 @@ impl Launch {
         while let Ok(l) = self.lines.recv_timeout(Duration::from_secs(2)) {
             self.seen.push(l);
         }
-        (code, self.seen)
+        if code.is_none() {
+            // The script hung: never leave its nodes running for the next tests.
+            kill_nodes(&self.seen);
+        }
+        (code, std::mem::take(&mut self.seen))
     }
 
     fn signal(&self, sig: nix::sys::signal::Signal) {
         let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.child.id() as i32), sig);
+    }
+}
+
+impl Drop for Launch {
+    /// A test that fails half-way must not leave the script or its nodes (own sessions) behind.
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+        while let Ok(l) = self.lines.try_recv() {
+            self.seen.push(l);
+        }
+        kill_nodes(&self.seen);
+    }
+}
+
+fn kill_nodes(lines: &[String]) {
+    for (_, pid) in pids(lines) {
+        if alive(pid) {
+            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), nix::sys::signal::Signal::SIGKILL);
+        }
     }
 }
 
