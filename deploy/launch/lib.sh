@@ -15,6 +15,8 @@ zargs=()          # Zenoh flags for the bridge
 cargs=()          # Zenoh flags for every other node
 stopping=0
 
+# Time comes from bash's $SECONDS, not $(date …): a signal arriving during a command substitution
+# can make bash fail the trap with a parse error.
 # nap SECONDS: a sleep that a signal interrupts at once. A foreground `sleep` would defer the INT/TERM
 # trap until it ends, and since the signal reaches only this script (not the sleep), bash may treat
 # it as handled by the child and drop it; `wait` on a background sleep runs the trap immediately.
@@ -53,7 +55,7 @@ wait_up() {
   local name="$1" secs="$2"; shift 2
   local pid deadline
   pid="$(pid_of "$name")"
-  deadline=$(( $(date +%s) + secs ))
+  deadline=$(( SECONDS + secs ))
   while :; do
     if ! kill -0 "$pid" 2>/dev/null; then
       echo "launch: $name died while starting; its log ($logdir/$name.log):" >&2
@@ -64,7 +66,7 @@ wait_up() {
       echo "launch: up $name"
       return 0
     fi
-    if [ "$(date +%s)" -ge "$deadline" ]; then
+    if [ "$SECONDS" -ge "$deadline" ]; then
       echo "launch: $name did not answer its status query within $secs s; its log ($logdir/$name.log):" >&2
       tail -n 20 "$logdir/$name.log" >&2
       return 1
@@ -82,8 +84,8 @@ stop_all() {
     pid="${node_pids[$i]}"; name="${node_names[$i]}"
     kill -0 "$pid" 2>/dev/null || continue
     kill -INT "$pid" 2>/dev/null || true
-    deadline=$(( $(date +%s) + STOP_WAIT ))
-    while kill -0 "$pid" 2>/dev/null && [ "$(date +%s)" -lt "$deadline" ]; do sleep 0.1; done
+    deadline=$(( SECONDS + STOP_WAIT ))
+    while kill -0 "$pid" 2>/dev/null && [ "$SECONDS" -lt "$deadline" ]; do sleep 0.1; done
     if kill -0 "$pid" 2>/dev/null; then
       echo "launch: $name ($pid) did not stop within $STOP_WAIT s: SIGKILL" >&2
       kill -KILL "$pid" 2>/dev/null || true
@@ -107,7 +109,7 @@ on_signal() {
 # everything) as soon as any node dies.
 supervise() {
   local secs="${1:-0}" start_s i
-  start_s=$(date +%s)
+  start_s=$SECONDS
   while :; do
     for i in "${!node_pids[@]}"; do
       if ! kill -0 "${node_pids[$i]}" 2>/dev/null; then
@@ -117,7 +119,7 @@ supervise() {
         exit 1
       fi
     done
-    if [ "$secs" != 0 ] && [ $(( $(date +%s) - start_s )) -ge "$secs" ]; then
+    if [ "$secs" != 0 ] && [ $(( SECONDS - start_s )) -ge "$secs" ]; then
       return 0
     fi
     nap 0.5
