@@ -28,6 +28,7 @@ use mocap_fusion::{ArduinoAngles, Quat};
 use mocap_wire::line::parse_line;
 use mocap_wire::{decode, keys, Orientation, SouSample};
 use sou_firmware_tests::{have, make};
+use mocap_tests::{eventually, loopback_session, query_json};
 use zenoh::sample::SampleKind;
 
 const POSE0: [f64; 3] = [20.0, -10.0, 30.0]; // roll, pitch, ZYX yaw (deg)
@@ -36,61 +37,7 @@ const HOLD: f64 = 5.0;
 const TURN: f64 = 6.0;
 const RATE: f64 = 30.0; // deg/s about earth z
 
-// Small helpers in the style of the workspace's mocap-tests crate (kept local so this crate does not
-// depend on it).
-
-/// A Zenoh peer on loopback (no multicast scouting, ephemeral port) and its locator.
-async fn loopback_session() -> (zenoh::Session, String) {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", "\"peer\"").unwrap();
-    c.insert_json5("listen/endpoints", "[\"tcp/127.0.0.1:0\"]")
-        .unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    let s = zenoh::open(c).await.expect("zenoh session");
-    let loc = s
-        .info()
-        .locators()
-        .await
-        .into_iter()
-        .next()
-        .expect("a listening locator")
-        .to_string();
-    (s, loc)
-}
-
-/// Queries `key` once; the first reply's payload as JSON.
-async fn query_json(session: &zenoh::Session, key: &str) -> Option<serde_json::Value> {
-    let replies = session
-        .get(key)
-        .timeout(Duration::from_secs(2))
-        .await
-        .ok()?;
-    let reply = replies.recv_async().await.ok()?;
-    let bytes = match reply.result() {
-        Ok(s) => s.payload().to_bytes().to_vec(),
-        Err(e) => e.payload().to_bytes().to_vec(),
-    };
-    serde_json::from_slice(&bytes).ok()
-}
-
-/// Polls `f` every 50 ms until it returns `Some` or `within` passes.
-async fn eventually<T, F, Fut>(within: Duration, mut f: F) -> Option<T>
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = Option<T>>,
-{
-    let deadline = Instant::now() + within;
-    loop {
-        if let Some(v) = f().await {
-            return Some(v);
-        }
-        if Instant::now() >= deadline {
-            return None;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-}
+// Zenoh helpers are the workspace's (mocap-tests); this crate's own Proc takes a binary path.
 
 /// A child process killed when dropped; stderr in a file.
 struct Proc {
@@ -423,7 +370,7 @@ async fn through_the_bridge(line: &str) {
         "simulation too slow; stats: {:?}",
         sim.stats()
     );
-    let status = query_json(&session, &keys::bridge_status(rig))
+    let status = query_json(&session, &keys::bridge_status(rig), None)
         .await
         .expect("bridge status");
     let stats = sim.stats();
@@ -445,7 +392,7 @@ async fn through_the_bridge(line: &str) {
     })
     .await;
     let unplug_s = killed.elapsed().as_secs_f64();
-    let after = query_json(&session, &keys::bridge_status(rig))
+    let after = query_json(&session, &keys::bridge_status(rig), None)
         .await
         .expect("bridge status after the kill");
     let bridge_err = bridge.stderr_text();
