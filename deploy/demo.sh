@@ -82,7 +82,8 @@ ctl start walk > "$out/ctl-start.json"
 step "sou-sim: $sous SOUs on pseudo-terminals in $out/tty (faults: $faults)"
 "$bin/sou-sim" --count "$sous" --dir "$out/tty" --faults "$faults" --duration $((seconds + 30)) \
   > "$out/sou-sim.json" 2> "$out/sou-sim.log" &
-pids+=($!)
+sim=$!
+pids+=($sim)
 
 sleep 1
 if [ "$watch" = 1 ]; then
@@ -97,7 +98,7 @@ session="$out/sessions/walk"
 kill -INT "$recorder" "$bridge"
 wait "$recorder" || fail "mocap-record exited with an error (see $out/mocap-record.log)"
 wait "$bridge" || fail "sou-bridge exited with an error (see $out/sou-bridge.log)"
-pids=("${pids[0]}")
+pids=("$sim")   # the units stop with the cleanup trap
 
 step "mocap-record verify $session"
 "$bin/mocap-record" verify "$session" | tail -3
