@@ -155,8 +155,8 @@ pub fn raw_path(input: &Path) -> PathBuf {
 pub fn clean_path(input: &Path, opts: &CleanOptions) -> Result<Cleaned, CleanError> {
     let path = raw_path(input);
     let origin = path.display().to_string();
-    let data = std::fs::read(&path).map_err(|source| CleanError::Io { origin: origin.clone(), source })?;
-    clean_bytes(&data, &origin, opts)
+    let mut file = std::fs::File::open(&path).map_err(|source| CleanError::Io { origin: origin.clone(), source })?;
+    clean_reader(&mut file, &origin, opts, &mut |_| {})
 }
 
 fn excerpt(line: &[u8]) -> String {
@@ -170,8 +170,8 @@ fn excerpt(line: &[u8]) -> String {
 
 /// String equality for short ids without a `memcmp` call (this runs once per line).
 #[inline]
-fn same(a: &str, b: &str) -> bool {
-    a.len() == b.len() && a.bytes().zip(b.bytes()).all(|(x, y)| x == y)
+fn same(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x == y)
 }
 
 fn sou_index(sous: &mut Vec<SouSeries>, id: &str) -> usize {
@@ -224,6 +224,96 @@ pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
     split(a).cmp(&split(b)).then_with(|| a.cmp(b))
 }
 
+/// One strict decimal field, the bytes from `*pos` up to the next `,` or the end, with exactly the
+/// rules and the value of [`parse_decimal`] (1–16 bytes, an optional leading `-`, digits with at most
+/// one `.` that has digits on both sides); `*pos` moves past the comma. `None` if it is not one.
+#[inline]
+fn decimal_field(b: &[u8], pos: &mut usize) -> Option<f64> {
+    const POW10: [f64; 17] =
+        [1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15, 1e16];
+    let start = *pos;
+    let mut i = start;
+    let neg = b.get(i) == Some(&b'-');
+    i += neg as usize;
+    let mut m: u64 = 0;
+    let mut int_digits = 0usize;
+    let mut frac_digits = 0usize;
+    let mut dot = false;
+    while let Some(&c) = b.get(i) {
+        match c {
+            b'0'..=b'9' => {
+                m = m.wrapping_mul(10).wrapping_add((c - b'0') as u64);
+                if dot {
+                    frac_digits += 1;
+                } else {
+                    int_digits += 1;
+                }
+            }
+            b'.' if !dot => dot = true,
+            b',' => break,
+            _ => return None,
+        }
+        i += 1;
+    }
+    // The length rule first: it also bounds the digit count, so `m` above cannot have wrapped
+    // on an accepted field.
+    if i - start > 16 || int_digits == 0 || (dot && frac_digits == 0) {
+        return None;
+    }
+    *pos = i + 1;
+    let v = m as f64 / POW10[frac_digits];
+    Some(if neg { -v } else { v })
+}
+
+/// The fast path for a whole valid line `t_ms,SOU,y1,p1,r1,y2,p2,r2`: one pass over the bytes, no
+/// allocation, and the same acceptance and values as the general path (`t_ms` a non-negative strict
+/// decimal without a sign, then [`fast_v1`]); `None` for anything else, which the general path then
+/// names a reason for.
+#[inline]
+pub fn fast_line(line: &[u8]) -> Option<(f64, &[u8], [f64; 6])> {
+    let mut pos = 0;
+    if line.first() == Some(&b'-') {
+        return None;
+    }
+    let t = decimal_field(line, &mut pos)?;
+    if pos > line.len() {
+        return None; // the line ended after t_ms
+    }
+    let sou_start = pos;
+    while pos < line.len() && line[pos] != b',' {
+        if !line[pos].is_ascii_alphanumeric() {
+            return None;
+        }
+        pos += 1;
+    }
+    let sou = &line[sou_start..pos];
+    if sou.is_empty() || sou.len() > mocap_wire::sample::MAX_SOU_ID || pos >= line.len() {
+        return None;
+    }
+    pos += 1;
+    let mut a = [0.0; 6];
+    for (k, v) in a.iter_mut().enumerate() {
+        if pos > line.len() {
+            return None; // fewer than six numbers
+        }
+        let x = decimal_field(line, &mut pos)?;
+        let ok = match k % 3 {
+            0 => (0.0..=360.0).contains(&x),
+            1 => (-90.0..=90.0).contains(&x),
+            _ => (-180.0..=180.0).contains(&x),
+        };
+        if !ok {
+            return None;
+        }
+        *v = x;
+    }
+    // The last number must end the line: `pos` is one past it exactly when no comma followed.
+    if pos != line.len() + 1 {
+        return None;
+    }
+    Some((t, sou, a))
+}
+
 /// Cleans a whole log held in memory. `origin` names it in reports and errors.
 pub fn clean_bytes(data: &[u8], origin: &str, opts: &CleanOptions) -> Result<Cleaned, CleanError> {
     clean_bytes_with_progress(data, origin, opts, &mut |_| {})
@@ -236,112 +326,194 @@ pub fn clean_bytes_with_progress(
     opts: &CleanOptions,
     progress: &mut dyn FnMut(usize),
 ) -> Result<Cleaned, CleanError> {
-    if !opts.skip_seconds.is_finite() || opts.skip_seconds < 0.0 {
-        return Err(CleanError::BadSkip(opts.skip_seconds));
-    }
-    let mut sous: Vec<SouSeries> = Vec::new();
-    let mut dropped = Vec::new();
+    let mut c = Cleaner::new(origin, opts)?;
     let mut pos = 0usize;
-    let mut lineno = 0usize;
-    let mut data_lines = 0usize;
-    // The SOU most recently seen: lines of one unit often come in runs, and there are few units.
-    let mut last_sou = usize::MAX;
     while pos < data.len() {
-        let (raw, complete) = match memchr::memchr(b'\n', &data[pos..]) {
+        match memchr::memchr(b'\n', &data[pos..]) {
             Some(i) => {
-                let l = &data[pos..pos + i];
+                c.line(&data[pos..pos + i], true)?;
                 pos += i + 1;
-                (l, true)
             }
             None => {
-                let l = &data[pos..];
+                c.line(&data[pos..], false)?;
                 pos = data.len();
-                (l, false)
             }
-        };
-        lineno += 1;
-        if lineno & 0xffff == 0 {
+        }
+        if c.lineno & 0xffff == 0 {
             progress(pos);
         }
+    }
+    progress(data.len());
+    c.finish()
+}
+
+/// Bytes read at a time by [`clean_reader`]: small enough to stay in cache, large enough that
+/// the system calls do not matter.
+const READ_CHUNK: usize = 256 << 10;
+
+/// Cleans a log read from `r` chunk by chunk (the file is never held in memory whole), calling
+/// `progress(bytes_done)` every few thousand lines. A read error is [`CleanError::Io`]; a line
+/// longer than a chunk is still one line.
+pub fn clean_reader(
+    r: &mut dyn std::io::Read,
+    origin: &str,
+    opts: &CleanOptions,
+    progress: &mut dyn FnMut(usize),
+) -> Result<Cleaned, CleanError> {
+    let mut c = Cleaner::new(origin, opts)?;
+    let mut buf = vec![0u8; READ_CHUNK];
+    // buf[start..end] is read but not yet cleaned; `done` counts the bytes before buf[0].
+    let (mut start, mut end, mut done) = (0usize, 0usize, 0usize);
+    loop {
+        while let Some(i) = memchr::memchr(b'\n', &buf[start..end]) {
+            c.line(&buf[start..start + i], true)?;
+            start += i + 1;
+            if c.lineno & 0xffff == 0 {
+                progress(done + start);
+            }
+        }
+        buf.copy_within(start..end, 0);
+        done += start;
+        end -= start;
+        start = 0;
+        if end == buf.len() {
+            buf.resize(2 * buf.len(), 0);
+        }
+        let k = loop {
+            match r.read(&mut buf[end..]) {
+                Ok(k) => break k,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(source) => return Err(CleanError::Io { origin: origin.to_string(), source }),
+            }
+        };
+        if k == 0 {
+            if end > 0 {
+                c.line(&buf[..end], false)?;
+            }
+            progress(done + end);
+            return c.finish();
+        }
+        end += k;
+    }
+}
+
+/// Cleaning state over a sequence of lines.
+struct Cleaner<'a> {
+    origin: &'a str,
+    opts: &'a CleanOptions,
+    sous: Vec<SouSeries>,
+    dropped: Vec<Dropped>,
+    lineno: usize,
+    data_lines: usize,
+    /// The SOU most recently seen: lines of one unit often come in runs, and there are few units.
+    last_sou: usize,
+}
+
+impl<'a> Cleaner<'a> {
+    fn new(origin: &'a str, opts: &'a CleanOptions) -> Result<Self, CleanError> {
+        if !opts.skip_seconds.is_finite() || opts.skip_seconds < 0.0 {
+            return Err(CleanError::BadSkip(opts.skip_seconds));
+        }
+        Ok(Cleaner {
+            origin,
+            opts,
+            sous: Vec::new(),
+            dropped: Vec::new(),
+            lineno: 0,
+            data_lines: 0,
+            last_sou: usize::MAX,
+        })
+    }
+
+    /// One input line without its `\n`; `complete` is false for a last line that has none.
+    #[inline]
+    fn line(&mut self, raw: &[u8], complete: bool) -> Result<(), CleanError> {
+        self.lineno += 1;
+        let lineno = self.lineno;
         let line = raw.strip_suffix(b"\r").unwrap_or(raw);
+        let dropped = &mut self.dropped;
         let mut drop = |reason| dropped.push(Dropped { line: lineno, reason, text: excerpt(line) });
         if lineno == 1 && line == HEADER.as_bytes() {
-            continue;
+            return Ok(());
         }
-        data_lines += 1;
-        if data_lines <= opts.skip_lines {
+        self.data_lines += 1;
+        if self.data_lines <= self.opts.skip_lines {
             drop(DropReason::SkipLines);
-            continue;
+            return Ok(());
         }
         if !complete {
             drop(DropReason::Line(RejectReason::Incomplete));
-            continue;
+            return Ok(());
         }
-        if line.is_empty() {
-            drop(DropReason::Line(RejectReason::Empty));
-            continue;
-        }
-        let Some(comma) = line.iter().position(|&b| b == b',') else {
-            drop(DropReason::Line(RejectReason::FieldCount));
-            continue;
-        };
-        let t = match std::str::from_utf8(&line[..comma]).ok().map(parse_decimal) {
-            Some(Ok(t)) if t >= 0.0 && !line[..comma].starts_with(b"-") => t,
-            _ => {
-                drop(DropReason::BadTime);
-                continue;
+        let sous = &mut self.sous;
+        let (si, t, a) = if let Some((t, sou, a)) = fast_line(line) {
+            let si = if self.last_sou < sous.len() && same(sous[self.last_sou].id.as_bytes(), sou) {
+                self.last_sou
+            } else {
+                // ASCII alphanumerics: always UTF-8.
+                sou_index(sous, std::str::from_utf8(sou).unwrap_or_default())
+            };
+            (si, t, a)
+        } else {
+            if line.is_empty() {
+                drop(DropReason::Line(RejectReason::Empty));
+                return Ok(());
             }
-        };
-        let rest = &line[comma + 1..];
-        let (si, a) = match fast_v1(rest) {
-            Some((sou, a)) => {
-                let si = if last_sou < sous.len() && same(&sous[last_sou].id, sou) {
-                    last_sou
-                } else {
-                    sou_index(&mut sous, sou)
-                };
-                (si, a)
-            }
-            // Not a plain valid v1 line: the wire crate decides, and names the reason.
-            None => match parse_line(rest) {
-                Ok(Some(p)) if p.format == LineFormat::V1 => {
-                    // Unreachable while `fast_v1` accepts every valid v1 line; kept as the reference.
-                    let mut a = [0.0; 6];
-                    for (k, n) in p.nodes.iter().enumerate() {
-                        if let Some(Orientation::SouEuler { yaw, pitch, roll }) = n {
-                            a[3 * k..3 * k + 3].copy_from_slice(&[*yaw, *pitch, *roll]);
+            let Some(comma) = line.iter().position(|&b| b == b',') else {
+                drop(DropReason::Line(RejectReason::FieldCount));
+                return Ok(());
+            };
+            let t = match std::str::from_utf8(&line[..comma]).ok().map(parse_decimal) {
+                Some(Ok(t)) if t >= 0.0 && !line[..comma].starts_with(b"-") => t,
+                _ => {
+                    drop(DropReason::BadTime);
+                    return Ok(());
+                }
+            };
+            let rest = &line[comma + 1..];
+            match fast_v1(rest) {
+                Some((sou, a)) => (sou_index(sous, sou), t, a),
+                // Not a plain valid v1 line: the wire crate decides, and names the reason.
+                None => match parse_line(rest) {
+                    Ok(Some(p)) if p.format == LineFormat::V1 => {
+                        // Unreachable while `fast_v1` accepts every valid v1 line; kept as the reference.
+                        let mut a = [0.0; 6];
+                        for (k, n) in p.nodes.iter().enumerate() {
+                            if let Some(Orientation::SouEuler { yaw, pitch, roll }) = n {
+                                a[3 * k..3 * k + 3].copy_from_slice(&[*yaw, *pitch, *roll]);
+                            }
                         }
+                        (sou_index(sous, &p.sou), t, a)
                     }
-                    (sou_index(&mut sous, &p.sou), a)
-                }
-                Ok(Some(_)) => {
-                    drop(DropReason::NotV1);
-                    continue;
-                }
-                Ok(None) => {
-                    drop(DropReason::Diagnostic);
-                    continue;
-                }
-                Err(r) => {
-                    drop(DropReason::Line(r));
-                    continue;
-                }
-            },
+                    Ok(Some(_)) => {
+                        drop(DropReason::NotV1);
+                        return Ok(());
+                    }
+                    Ok(None) => {
+                        drop(DropReason::Diagnostic);
+                        return Ok(());
+                    }
+                    Err(r) => {
+                        drop(DropReason::Line(r));
+                        return Ok(());
+                    }
+                },
+            }
         };
-        last_sou = si;
+        self.last_sou = si;
         let s = &mut sous[si];
         if let Some(&prev) = s.t_ms.last() {
             if t == prev {
                 drop(DropReason::Duplicate);
-                continue;
+                return Ok(());
             }
             if t < prev {
-                if opts.drop_backwards {
+                if self.opts.drop_backwards {
                     drop(DropReason::TimeBackwards);
-                    continue;
+                    return Ok(());
                 }
                 return Err(CleanError::Backwards {
-                    origin: origin.to_string(),
+                    origin: self.origin.to_string(),
                     line: lineno,
                     sou: s.id.clone(),
                     t,
@@ -353,49 +525,191 @@ pub fn clean_bytes_with_progress(
         s.t_ms.push(t);
         s.angles.push(a);
         s.line.push(lineno.min(u32::MAX as usize) as u32);
+        Ok(())
     }
-    progress(data.len());
-    let first = sous.iter().filter_map(|s| s.t_ms.first().copied()).fold(f64::INFINITY, f64::min);
-    if opts.skip_seconds > 0.0 && first.is_finite() {
-        let cut = first + opts.skip_seconds * 1000.0;
+
+    /// Fixed-length cleaning by time, the re-basing, the natural SOU order.
+    fn finish(self) -> Result<Cleaned, CleanError> {
+        let Cleaner { origin, opts, mut sous, mut dropped, lineno, .. } = self;
+        let first = sous.iter().filter_map(|s| s.t_ms.first().copied()).fold(f64::INFINITY, f64::min);
+        if opts.skip_seconds > 0.0 && first.is_finite() {
+            let cut = first + opts.skip_seconds * 1000.0;
+            for s in &mut sous {
+                let n = s.t_ms.iter().take_while(|&&t| t < cut).count();
+                for k in 0..n {
+                    dropped.push(Dropped {
+                        line: s.line[k] as usize,
+                        reason: DropReason::SkipSeconds,
+                        text: format!("(t_ms {})", s.t_ms[k]),
+                    });
+                }
+                s.t_ms.drain(..n);
+                s.angles.drain(..n);
+                s.line.drain(..n);
+            }
+            sous.retain(|s| !s.t_ms.is_empty());
+            dropped.sort_by_key(|d| d.line);
+        }
+        let t0 = sous.iter().filter_map(|s| s.t_ms.first().copied()).fold(f64::INFINITY, f64::min);
+        if !t0.is_finite() {
+            let mut counts: Vec<(String, usize)> = Vec::new();
+            for d in &dropped {
+                let r = d.reason.to_string();
+                match counts.iter_mut().find(|(k, _)| *k == r) {
+                    Some((_, n)) => *n += 1,
+                    None => counts.push((r, 1)),
+                }
+            }
+            let reasons = if counts.is_empty() {
+                "the input is empty".to_string()
+            } else {
+                let first = &dropped[0];
+                let list: Vec<String> = counts.iter().map(|(r, n)| format!("{n} {r}")).collect();
+                format!("{}; the first, line {}: {:?}", list.join(", "), first.line, first.text)
+            };
+            return Err(CleanError::Empty { origin: origin.to_string(), lines: lineno, dropped: dropped.len(), reasons });
+        }
         for s in &mut sous {
-            let n = s.t_ms.iter().take_while(|&&t| t < cut).count();
-            for k in 0..n {
-                dropped.push(Dropped {
-                    line: s.line[k] as usize,
-                    reason: DropReason::SkipSeconds,
-                    text: format!("(t_ms {})", s.t_ms[k]),
-                });
-            }
-            s.t_ms.drain(..n);
-            s.angles.drain(..n);
-            s.line.drain(..n);
+            s.t_ms.iter_mut().for_each(|t| *t -= t0);
         }
-        sous.retain(|s| !s.t_ms.is_empty());
-        dropped.sort_by_key(|d| d.line);
+        sous.sort_by(|a, b| natural_cmp(&a.id, &b.id));
+        Ok(Cleaned { origin: origin.to_string(), sous, dropped, lines_read: lineno, t0_ms: t0 })
     }
-    let t0 = sous.iter().filter_map(|s| s.t_ms.first().copied()).fold(f64::INFINITY, f64::min);
-    if !t0.is_finite() {
-        let mut counts: Vec<(String, usize)> = Vec::new();
-        for d in &dropped {
-            let r = d.reason.to_string();
-            match counts.iter_mut().find(|(k, _)| *k == r) {
-                Some((_, n)) => *n += 1,
-                None => counts.push((r, 1)),
-            }
-        }
-        let reasons = if counts.is_empty() {
-            "the input is empty".to_string()
-        } else {
-            let first = &dropped[0];
-            let list: Vec<String> = counts.iter().map(|(r, n)| format!("{n} {r}")).collect();
-            format!("{}; the first, line {}: {:?}", list.join(", "), first.line, first.text)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The general path's verdict on a line: `t_ms` through `parse_decimal`, the rest through
+    /// [`fast_v1`] (itself checked against the wire crate's `parse_line` in the test suite).
+    fn general(line: &[u8]) -> Option<(f64, String, [f64; 6])> {
+        let comma = line.iter().position(|&b| b == b',')?;
+        let t = match std::str::from_utf8(&line[..comma]).ok().map(parse_decimal) {
+            Some(Ok(t)) if t >= 0.0 && !line[..comma].starts_with(b"-") => t,
+            _ => return None,
         };
-        return Err(CleanError::Empty { origin: origin.to_string(), lines: lineno, dropped: dropped.len(), reasons });
+        fast_v1(&line[comma + 1..]).map(|(s, a)| (t, s.to_string(), a))
     }
-    for s in &mut sous {
-        s.t_ms.iter_mut().for_each(|t| *t -= t0);
+
+    fn fast(line: &[u8]) -> Option<(f64, String, [f64; 6])> {
+        fast_line(line).map(|(t, s, a)| (t, String::from_utf8(s.to_vec()).unwrap(), a))
     }
-    sous.sort_by(|a, b| natural_cmp(&a.id, &b.id));
-    Ok(Cleaned { origin: origin.to_string(), sous, dropped, lines_read: lineno, t0_ms: t0 })
+
+    fn same_verdict(line: &[u8]) {
+        let (f, g) = (fast(line), general(line));
+        // Bit for bit, signs of zeros included.
+        let bits = |v: &Option<(f64, String, [f64; 6])>| {
+            v.as_ref().map(|(t, s, a)| (t.to_bits(), s.clone(), a.map(f64::to_bits)))
+        };
+        assert_eq!(bits(&f), bits(&g), "{:?}", String::from_utf8_lossy(line));
+    }
+
+    #[test]
+    fn fast_line_agrees_with_the_general_path() {
+        for l in [
+            "12.5,N0,180.0,0.0,0.0,359.99,-89.9,179.9",
+            "0,N10,0,0,0,0,0,0",
+            "0,N10,0,0,0,0,0,0,",
+            "0,N10,0,0,0,0,0",
+            "0,N10,0,0,0,0,0,",
+            "-0,N1,0,0,0,0,0,0",
+            "1,,0,0,0,0,0,0",
+            "1,N1",
+            "1,N1,",
+            "1",
+            "",
+            ",",
+            "1.,N1,0,0,0,0,0,0",
+            ".5,N1,0,0,0,0,0,0",
+            "1,N1,-0,-0.0,-0,0,-0,0",
+            "1,N1,360.0000000001,0,0,0,0,0",
+            "1,N1,1.2.3,0,0,0,0,0",
+            "1,N1,-,0,0,0,0,0",
+            "1,N-1,0,0,0,0,0,0",
+            "1,N\u{e9},0,0,0,0,0,0",
+            "12345678901234567,N1,0,0,0,0,0,0",
+            "1234567890123456,N1,0,0,0,0,0,0",
+            "1,N1,0.00000000000001,0,0,0,0,0",
+            "1,N1,0.000000000000001,0,0,0,0,0",
+            "1,ABCDEFGHIJKLMNOPQ,0,0,0,0,0,0",
+            "1,ABCDEFGHIJKLMNOP,0,0,0,0,0,0",
+            "1,N1,0,0,0,0,0,0 ",
+            "1, N1,0,0,0,0,0,0",
+        ] {
+            same_verdict(l.as_bytes());
+        }
+        // Random lines from the characters that matter, most of them nearly valid.
+        let mut rng = crate::synth::Rng::new(21);
+        let alphabet = b"0123456789.-,N ";
+        let mut accepted = 0;
+        for _ in 0..300_000 {
+            let mut line = b"1234.5,N3,180.25,-45.5,90.125,0.0,12.0,-179.875".to_vec();
+            for _ in 0..(rng.next_u64() % 4) {
+                let i = (rng.next_u64() as usize) % (line.len() + 1);
+                let c = alphabet[(rng.next_u64() as usize) % alphabet.len()];
+                match rng.next_u64() % 3 {
+                    0 if i < line.len() => line[i] = c,
+                    1 if i < line.len() => {
+                        line.remove(i);
+                    }
+                    _ => line.insert(i, c),
+                }
+            }
+            accepted += fast(&line).is_some() as usize;
+            same_verdict(&line);
+        }
+        assert!(accepted > 10_000, "the fuzz should also exercise accepted lines ({accepted})");
+    }
+
+    #[test]
+    fn the_reader_and_the_in_memory_cleaner_agree_across_chunk_boundaries() {
+        // Lines longer than a chunk, a torn last line, CRLF, a header, garbage: the same result.
+        let mut text = String::from("t_ms,SOU,yaw1,pitch1,roll1,yaw2,pitch2,roll2\r\n");
+        let mut t = 0.0;
+        while text.len() < 3 * READ_CHUNK {
+            t += 38.5;
+            text.push_str(&format!("{t},N1,10.5,1,2,3,4,5\n"));
+            if text.len() % 7 == 0 {
+                text.push_str("garbage\n");
+            }
+        }
+        text.push_str(&"x".repeat(READ_CHUNK + 10));
+        text.push('\n');
+        text.push_str(&format!("{},N1,1,2,3,4,5,6\r\n", t + 40.0));
+        text.push_str("99999,N1,1,2,3"); // torn
+        let a = clean_bytes(text.as_bytes(), "f", &CleanOptions::default()).unwrap();
+        // A reader that hands out odd-sized pieces.
+        struct Odd<'a>(&'a [u8], usize);
+        impl std::io::Read for Odd<'_> {
+            fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+                self.1 += 1;
+                let n = buf.len().min(self.0.len()).min(1 + (self.1 * 7919) % 100_000);
+                buf[..n].copy_from_slice(&self.0[..n]);
+                self.0 = &self.0[n..];
+                Ok(n)
+            }
+        }
+        let b = clean_reader(&mut Odd(text.as_bytes(), 0), "f", &CleanOptions::default(), &mut |_| {}).unwrap();
+        assert_eq!(a.lines_read, b.lines_read);
+        assert_eq!(a.dropped, b.dropped);
+        assert_eq!(a.sous.len(), b.sous.len());
+        for (x, y) in a.sous.iter().zip(&b.sous) {
+            assert_eq!((&x.id, &x.t_ms, &x.angles, &x.line), (&y.id, &y.t_ms, &y.angles, &y.line));
+        }
+        assert!(a.dropped.iter().any(|d| d.reason == DropReason::Line(RejectReason::Incomplete)));
+        assert!(a.samples() > 10_000);
+    }
+
+    #[test]
+    fn a_read_error_names_the_origin() {
+        struct Broken;
+        impl std::io::Read for Broken {
+            fn read(&mut self, _: &mut [u8]) -> std::io::Result<usize> {
+                Err(std::io::Error::other("device gone"))
+            }
+        }
+        let e = clean_reader(&mut Broken, "session/raw.csv", &CleanOptions::default(), &mut |_| {}).unwrap_err();
+        assert!(e.to_string().contains("session/raw.csv") && e.to_string().contains("device gone"), "{e}");
+    }
 }

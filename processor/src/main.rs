@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use mocap_body::Body;
-use mocap_process::clean::{clean_bytes_with_progress, raw_path, CleanOptions, Cleaned};
+use mocap_process::clean::{clean_reader, raw_path, CleanOptions, Cleaned};
 use mocap_process::error_budget::{error_budget, format_table, MADGWICK_DYNAMIC, MADGWICK_STATIC};
 use mocap_process::pipeline::{process, PipelineConfig, Progress, RelativeMode};
 use mocap_process::smooth::SmoothSpec;
@@ -240,17 +240,18 @@ impl Progress for Bar {
 fn load(input: &InputArgs, bar: &mut Bar) -> Result<Cleaned> {
     let path = raw_path(&input.input);
     let origin = path.display().to_string();
-    let data = std::fs::read(&path).with_context(|| format!("{origin}: cannot read"))?;
+    let mut file = std::fs::File::open(&path).with_context(|| format!("{origin}: cannot read"))?;
+    let size = file.metadata().map(|m| m.len()).unwrap_or(0);
     let opts = CleanOptions {
         skip_lines: input.skip_lines,
         skip_seconds: input.skip_seconds,
         drop_backwards: input.drop_backwards,
     };
-    bar.stage("clean", data.len() as u64);
+    bar.stage("clean", size);
     let mut done = 0u64;
-    let cleaned = clean_bytes_with_progress(&data, &origin, &opts, &mut |pos| {
-        bar.advance(pos as u64 - done);
-        done = pos as u64;
+    let cleaned = clean_reader(&mut file, &origin, &opts, &mut |pos| {
+        bar.advance((pos as u64).saturating_sub(done));
+        done = done.max(pos as u64);
     });
     let cleaned = cleaned?;
     if input.report {

@@ -20,94 +20,159 @@ const DIGITS2: &[u8; 200] =
 
 const POW: [f64; 10] = [1.0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9];
 
-/// A row being formatted in a fixed stack buffer: no allocation, no memcpy call per field.
-struct Row {
-    b: [u8; 320],
-    n: usize,
-    overflow: bool,
+/// The 8 decimal digits of `n < 10^8` (leading zeros included) as ASCII in a little-endian `u64`: the
+/// most significant digit is the lowest byte. Divisions by 10^4, 100 and 10 happen in parallel
+/// lanes of one register (multiply-shift by reciprocals exact in these ranges; see the tests).
+#[inline]
+fn digits8(n: u32) -> u64 {
+    debug_assert!(n < 100_000_000);
+    let x = n as u64;
+    // Two 32-bit lanes: the high four digits in the low lane, the low four in the high lane.
+    let x = (x / 10_000) | ((x % 10_000) << 32);
+    // Each lane < 10^4: ⌊v·10486 / 2^20⌋ = ⌊v / 100⌋ (exact below 43 699); four 16-bit lanes.
+    let hi = ((x * 10_486) >> 20) & 0x0000_007f_0000_007f;
+    let x = hi | ((x - hi * 100) << 16);
+    // Each lane < 100: ⌊v·103 / 2^10⌋ = ⌊v / 10⌋ (exact below 179); eight byte lanes.
+    let hi = ((x * 103) >> 10) & 0x000f_000f_000f_000f;
+    let x = hi | ((x - hi * 10) << 8);
+    x + 0x3030_3030_3030_3030
 }
 
-impl Row {
+/// Output bytes: a fixed buffer with a cursor, flushed by the caller when [`Out::full`]. Every
+/// number is written with at most two stores; the 64-byte tail reserve makes the 8-byte stores
+/// always fit.
+struct Out {
+    b: Vec<u8>,
+    n: usize,
+}
+
+/// Flush threshold and the reserve beyond it (one row is far shorter than the reserve).
+const OUT_FLUSH: usize = 1 << 20;
+const OUT_RESERVE: usize = 4096;
+
+impl Out {
+    fn new() -> Out {
+        Out { b: vec![0; OUT_FLUSH + OUT_RESERVE], n: 0 }
+    }
+    #[inline]
+    fn full(&self) -> bool {
+        self.n >= OUT_FLUSH
+    }
     #[inline]
     fn bytes(&mut self, s: &[u8]) {
         if self.n + s.len() > self.b.len() {
-            self.overflow = true;
-            return;
+            self.b.resize(self.n + s.len() + OUT_RESERVE, 0);
         }
         self.b[self.n..self.n + s.len()].copy_from_slice(s);
         self.n += s.len();
     }
     #[inline]
     fn byte(&mut self, c: u8) {
-        if self.n < self.b.len() {
-            self.b[self.n] = c;
-            self.n += 1;
-        } else {
-            self.overflow = true;
-        }
+        self.bytes(&[c]);
     }
-    /// `v` with `dec` decimals, rounded half away from zero, never `-0`; values too large for the
-    /// fast path go through the standard formatter.
+    #[inline]
+    fn put8(&mut self, at: usize, v: u64) {
+        self.b[at..at + 8].copy_from_slice(&v.to_le_bytes());
+    }
+    /// `v` with `DEC` decimals, rounded half away from zero, never `-0`.
+    ///
+    /// The scaled value `m = round(|v|·10^DEC)` is written as its 8 (or 16) decimal digits at once
+    /// ([`digits8`]), the leading zeros of the integer part shifted out, and the `.` spliced in with
+    /// a second overlapping store.
     #[inline]
     fn fixed<const DEC: usize>(&mut self, v: f64) {
+        let r = v.abs() * POW[DEC];
+        if DEC > 7 || !(r < 9.0e15) || self.n + 40 > self.b.len() {
+            return self.fixed_slow::<DEC>(v);
+        }
+        let m = (r + 0.5) as u64;
+        if v < 0.0 && m != 0 {
+            self.b[self.n] = b'-';
+            self.n += 1;
+        }
+        let int_width = 8 - DEC;
+        if m < 100_000_000 {
+            let d = digits8(m as u32);
+            // Leading '0' digits (the low bytes), keeping at least one integer digit.
+            let zeros = ((d ^ 0x3030_3030_3030_3030).trailing_zeros() / 8) as usize;
+            let skip = zeros.min(int_width - 1);
+            let int_count = int_width - skip;
+            self.put8(self.n, d >> (8 * skip));
+            if DEC > 0 {
+                self.b[self.n + int_count] = b'.';
+                self.put8(self.n + int_count + 1, d >> (8 * int_width));
+                self.n += int_count + 1 + DEC;
+            } else {
+                self.n += int_count;
+            }
+        } else {
+            // m < 9·10^15: the high part has 1–8 digits, the low part all 8.
+            let (hi, lo) = ((m / 100_000_000) as u32, (m % 100_000_000) as u32);
+            let hc = hi.ilog10() as usize + 1;
+            self.put8(self.n, digits8(hi) >> (8 * (8 - hc)));
+            self.n += hc;
+            let d = digits8(lo);
+            self.put8(self.n, d);
+            if DEC > 0 {
+                self.b[self.n + int_width] = b'.';
+                self.put8(self.n + int_width + 1, d >> (8 * int_width));
+                self.n += 9;
+            } else {
+                self.n += 8;
+            }
+        }
+    }
+
+    /// The general case (integer parts ≥ 10^8, more than 7 decimals, non-finite values): digit
+    /// pairs from a table; the standard formatter beyond 9·10^15.
+    fn fixed_slow<const DEC: usize>(&mut self, v: f64) {
         let dec = DEC;
         let r = v.abs() * POW[dec];
-        if !r.is_finite() || r >= 9.0e15 || self.n + 40 > self.b.len() {
-            self.bytes(format!("{v:.dec$}").as_bytes());
-            return;
+        if !r.is_finite() || r >= 9.0e15 {
+            return self.bytes(format!("{v:.dec$}").as_bytes());
         }
         let m = (r + 0.5) as u64;
         let neg = v < 0.0 && m != 0;
         let p = const { 10u64.pow(DEC as u32) };
         let (mut int, mut frac) = (m / p, m % p);
-        let int_digits = int.checked_ilog10().unwrap_or(0) as usize + 1;
-        let len = neg as usize + int_digits + if dec > 0 { dec + 1 } else { 0 };
-        // Digits straight into place, from the right (the guard above leaves room).
-        let mut i = self.n + len;
+        let mut tmp = [0u8; 40];
+        let mut i = tmp.len();
         if dec > 0 {
             let mut k = dec;
             while k >= 2 {
                 i -= 2;
                 let two = (frac % 100) as usize * 2;
-                self.b[i..i + 2].copy_from_slice(&DIGITS2[two..two + 2]);
+                tmp[i..i + 2].copy_from_slice(&DIGITS2[two..two + 2]);
                 frac /= 100;
                 k -= 2;
             }
             if k == 1 {
                 i -= 1;
-                self.b[i] = b'0' + frac as u8;
+                tmp[i] = b'0' + frac as u8;
             }
             i -= 1;
-            self.b[i] = b'.';
+            tmp[i] = b'.';
         }
-        while int >= 100 {
-            i -= 2;
-            let two = (int % 100) as usize * 2;
-            self.b[i..i + 2].copy_from_slice(&DIGITS2[two..two + 2]);
-            int /= 100;
-        }
-        if int >= 10 {
-            i -= 2;
-            let two = int as usize * 2;
-            self.b[i..i + 2].copy_from_slice(&DIGITS2[two..two + 2]);
-        } else {
+        loop {
             i -= 1;
-            self.b[i] = b'0' + int as u8;
+            tmp[i] = b'0' + (int % 10) as u8;
+            int /= 10;
+            if int == 0 {
+                break;
+            }
         }
         if neg {
             i -= 1;
-            self.b[i] = b'-';
+            tmp[i] = b'-';
         }
-        debug_assert_eq!(i, self.n);
-        self.n += len;
+        self.bytes(&tmp[i..]);
     }
 
     /// A short name padded to 32 bytes: one fixed-size copy, then the cursor moves by its length.
     #[inline]
-    fn name(&mut self, padded: &Padded) {
+    fn name(&mut self, padded: &Padded, full: &str) {
         if padded.1 > 32 || self.n + 32 > self.b.len() {
-            self.overflow = true;
-            return;
+            return self.bytes(full.as_bytes());
         }
         self.b[self.n..self.n + 32].copy_from_slice(&padded.0);
         self.n += padded.1;
@@ -126,25 +191,20 @@ fn pad(s: &str) -> Padded {
 
 /// Appends `v` with exactly `dec` decimals (≤ 9; rounded half away from zero), never `-0`.
 pub fn push_fixed(buf: &mut Vec<u8>, v: f64, dec: u32) {
-    let mut r = Row { b: [0; 320], n: 0, overflow: false };
-    let dec = dec.min(9) as usize;
-    match dec {
-        0 => r.fixed::<0>(v),
-        1 => r.fixed::<1>(v),
-        2 => r.fixed::<2>(v),
-        3 => r.fixed::<3>(v),
-        4 => r.fixed::<4>(v),
-        5 => r.fixed::<5>(v),
-        6 => r.fixed::<6>(v),
-        7 => r.fixed::<7>(v),
-        8 => r.fixed::<8>(v),
-        _ => r.fixed::<9>(v),
+    let mut o = Out { b: vec![0; 64], n: 0 };
+    match dec.min(9) {
+        0 => o.fixed::<0>(v),
+        1 => o.fixed::<1>(v),
+        2 => o.fixed::<2>(v),
+        3 => o.fixed::<3>(v),
+        4 => o.fixed::<4>(v),
+        5 => o.fixed::<5>(v),
+        6 => o.fixed::<6>(v),
+        7 => o.fixed::<7>(v),
+        8 => o.fixed::<8>(v),
+        _ => o.fixed::<9>(v),
     }
-    if r.overflow {
-        buf.extend_from_slice(format!("{v:.dec$}").as_bytes());
-    } else {
-        buf.extend_from_slice(&r.b[..r.n]);
-    }
+    buf.extend_from_slice(&o.b[..o.n]);
 }
 
 /// Writes the output CSV, calling `progress(rows)` every few thousand rows.
@@ -161,22 +221,22 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
             None => groups.push(vec![i]),
         }
     }
+    let stamps: Vec<&[f64]> = groups.iter().map(|g| p.nodes[g[0]].t_ms.as_slice()).collect();
     let mut group_of = vec![0usize; p.nodes.len()];
     for (g, nodes) in groups.iter().enumerate() {
         nodes.iter().for_each(|&i| group_of[i] = g);
     }
     let mut next = vec![0usize; groups.len()];
-    let mut buf: Vec<u8> = Vec::with_capacity(1 << 20);
-    buf.extend_from_slice(HEADER.as_bytes());
-    buf.push(b'\n');
-    let mut row = Row { b: [0; 320], n: 0, overflow: false };
+    let mut out = Out::new();
+    out.bytes(HEADER.as_bytes());
+    out.byte(b'\n');
     let mut rows = 0u64;
     let mut tied: Vec<usize> = Vec::with_capacity(p.nodes.len());
     loop {
         let mut best: Option<(usize, f64)> = None;
         let mut ties = false;
-        for (g, nodes) in groups.iter().enumerate() {
-            if let Some(&t) = p.nodes[nodes[0]].t_ms.get(next[g]) {
+        for (g, t) in stamps.iter().enumerate() {
+            if let Some(&t) = t.get(next[g]) {
                 match best {
                     Some((_, bt)) if t > bt => {}
                     Some((_, bt)) if t == bt => ties = true,
@@ -191,9 +251,9 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
         // The rows of this instant, in body order.
         tied.clear();
         if ties {
-            for (g, nodes) in groups.iter().enumerate() {
-                if p.nodes[nodes[0]].t_ms.get(next[g]) == Some(&t) {
-                    tied.extend_from_slice(nodes);
+            for (g, ts) in stamps.iter().enumerate() {
+                if ts.get(next[g]) == Some(&t) {
+                    tied.extend_from_slice(&groups[g]);
                 }
             }
             tied.sort_unstable();
@@ -205,48 +265,34 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
             let n = &p.nodes[i];
             let q = n.q[j].quaternion();
             let e = n.euler[j];
-            row.n = 0;
-            row.overflow = false;
-            row.fixed::<3>(t);
-            row.byte(b',');
-            row.name(&padded[i].0);
-            row.byte(b',');
-            row.name(&padded[i].1);
+            out.fixed::<3>(t);
+            out.byte(b',');
+            out.name(&padded[i].0, names[i].0);
+            out.byte(b',');
+            out.name(&padded[i].1, names[i].1);
             for v in [q.w, q.i, q.j, q.k] {
-                row.byte(b',');
-                row.fixed::<7>(v);
+                out.byte(b',');
+                out.fixed::<7>(v);
             }
             for v in e {
-                row.byte(b',');
-                row.fixed::<4>(v);
+                out.byte(b',');
+                out.fixed::<4>(v);
             }
-            row.byte(b'\n');
-            if row.overflow {
-                // A row longer than the stack buffer (absurd values): the standard formatter.
-                buf.extend_from_slice(
-                    format!(
-                        "{t:.3},{},{},{:.7},{:.7},{:.7},{:.7},{:.4},{:.4},{:.4}\n",
-                        names[i].0, names[i].1, q.w, q.i, q.j, q.k, e[0], e[1], e[2]
-                    )
-                    .as_bytes(),
-                );
-            } else {
-                buf.extend_from_slice(&row.b[..row.n]);
-            }
+            out.byte(b'\n');
             rows += 1;
         }
-        for (g, nodes) in groups.iter().enumerate() {
-            if p.nodes[nodes[0]].t_ms.get(next[g]) == Some(&t) {
+        for (g, ts) in stamps.iter().enumerate() {
+            if ts.get(next[g]) == Some(&t) {
                 next[g] += 1;
             }
         }
-        if buf.len() > (1 << 20) - 512 {
-            w.write_all(&buf)?;
-            buf.clear();
+        if out.full() {
+            w.write_all(&out.b[..out.n])?;
+            out.n = 0;
             progress(rows);
         }
     }
-    w.write_all(&buf)?;
+    w.write_all(&out.b[..out.n])?;
     progress(rows);
     w.flush()
 }
@@ -317,6 +363,58 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn digits8_is_exact() {
+        let check = |n: u32| {
+            let got = digits8(n).to_le_bytes();
+            assert_eq!(&got, format!("{n:08}").as_bytes(), "{n}");
+        };
+        (0..200_000).for_each(check);
+        (0..100_000_000).step_by(997).for_each(check);
+        (99_800_000..100_000_000).for_each(check);
+        let mut rng = crate::synth::Rng::new(5);
+        (0..200_000).for_each(|_| check((rng.next_u64() % 100_000_000) as u32));
+    }
+
+    #[test]
+    fn fast_and_general_paths_agree_digit_for_digit() {
+        // The same rounding (half away from zero on v·10^dec) either way; only the digit emission differs.
+        let mut rng = crate::synth::Rng::new(12);
+        let both = |v: f64| {
+            let mut a = Out { b: vec![0; 64], n: 0 };
+            let mut b = Out { b: vec![0; 64], n: 0 };
+            a.fixed::<3>(v);
+            b.fixed_slow::<3>(v);
+            a.fixed::<4>(v);
+            b.fixed_slow::<4>(v);
+            a.fixed::<7>(v);
+            b.fixed_slow::<7>(v);
+            a.fixed::<0>(v);
+            b.fixed_slow::<0>(v);
+            assert_eq!(String::from_utf8_lossy(&a.b[..a.n]), String::from_utf8_lossy(&b.b[..b.n]), "{v}");
+        };
+        for _ in 0..100_000 {
+            let v = (rng.uniform() - 0.5) * 10f64.powi((rng.next_u64() % 10) as i32);
+            both(v);
+        }
+        for v in [
+            0.0, -0.0, 1.0, -1.0, 0.99999995, -0.99999995, 9.99999995, -9.9999999, 10.0, 9999.9999, 9999.99995,
+            -9999.99995, 99999.999, 99999.9995, 100000.0, 99_999_999.4, 99_999_999.9996, 1e8, -1e8, 123.00005, 5e-8,
+            -5e-8, 8.99e8, 8.99e11, 8.99e14, 3_599_999.9995, 3_600_000.0,
+        ] {
+            both(v);
+        }
+    }
+
+    #[test]
+    fn long_names_are_written_whole() {
+        let mut o = Out::new();
+        let long = "N".repeat(40);
+        o.name(&pad(&long), &long);
+        o.name(&pad("N0_0"), "N0_0");
+        assert_eq!(String::from_utf8_lossy(&o.b[..o.n]), format!("{long}N0_0"));
     }
 
     #[test]

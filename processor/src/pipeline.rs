@@ -7,7 +7,7 @@ use realfft::RealFftPlanner;
 
 use crate::clean::Cleaned;
 use crate::interp::{latest_at, lerp_at, slerp_at, uniform_clock, unwrap_series};
-use crate::smooth::{fft_angles, gaussian_angles, quat_gaussian, OneEuroRot, SmoothSpec};
+use crate::smooth::{fft_angles, gaussian_angles, quat_gaussian_in_place, OneEuroRot, SmoothSpec};
 use crate::tpose::{circular_mean, Calibration};
 
 /// How absolute readings become relative rotations.
@@ -329,13 +329,14 @@ pub fn process(
     // Stage: smoothing.
     progress.stage("smooth", n);
     let mut planner = RealFftPlanner::<f64>::new();
+    let mut scratch = Vec::new();
     for i in 0..times.len() {
         match cfg.relative {
             RelativeMode::Quat => {
                 let q = &mut rot[i];
                 match &cfg.smooth {
                     SmoothSpec::None => {}
-                    SmoothSpec::QuatGaussian { sigma } => *q = quat_gaussian(q, *sigma),
+                    SmoothSpec::QuatGaussian { sigma } => quat_gaussian_in_place(q, *sigma, &mut scratch),
                     SmoothSpec::OneEuro { mincutoff, beta, dcutoff } => {
                         *q = OneEuroRot::new(*mincutoff, *beta, *dcutoff).filter(&times[i], q)
                     }

@@ -316,10 +316,18 @@ pub fn amplitude_spectrum(x: &[f64], planner: &mut RealFftPlanner<f64>) -> Vec<f
 /// Gaussian smoothing of a rotation series: each quaternion is flipped into the hemisphere of its
 /// predecessor, the four components are filtered like [`gaussian_filter1d`], and renormalised.
 pub fn quat_gaussian(q: &[Rot], sigma: f64) -> Vec<Rot> {
+    let mut out = q.to_vec();
+    quat_gaussian_in_place(&mut out, sigma, &mut Vec::new());
+    out
+}
+
+/// [`quat_gaussian`] in place; `scratch` (any contents, reused across calls) holds the aligned
+/// input. Sums run in the same order as [`gaussian_filter1d_into`]'s, so results are identical.
+pub fn quat_gaussian_in_place(q: &mut [Rot], sigma: f64, scratch: &mut Vec<[f64; 4]>) {
     let n = q.len();
-    let mut comp: [Vec<f64>; 4] = std::array::from_fn(|_| Vec::with_capacity(n));
+    scratch.clear();
     let mut prev: Option<Quaternion<f64>> = None;
-    for r in q {
+    for r in q.iter() {
         let mut c = *r.quaternion();
         if let Some(p) = prev {
             if p.coords.dot(&c.coords) < 0.0 {
@@ -327,28 +335,41 @@ pub fn quat_gaussian(q: &[Rot], sigma: f64) -> Vec<Rot> {
             }
         }
         prev = Some(c);
-        comp[0].push(c.w);
-        comp[1].push(c.i);
-        comp[2].push(c.j);
-        comp[3].push(c.k);
+        scratch.push([c.w, c.i, c.j, c.k]);
     }
+    let x = &scratch[..];
     let kernel = gaussian_kernel(sigma);
-    let mut f: [Vec<f64>; 4] = Default::default();
-    for k in 0..4 {
-        gaussian_filter1d_into(&comp[k], &kernel, &mut f[k]);
-    }
-    (0..n)
-        .map(|i| {
-            let c = Quaternion::new(f[0][i], f[1][i], f[2][i], f[3][i]);
-            // Aligned unit quaternions never average to ~0 unless the series turns by ~180° within
-            // the kernel; keep the raw sample then.
-            if c.norm() < 1e-6 {
-                q[i]
-            } else {
-                UnitQuaternion::from_quaternion(c)
+    let r = kernel.len() / 2;
+    let finish = |acc: [f64; 4], raw: &Rot| {
+        let c = Quaternion::new(acc[0], acc[1], acc[2], acc[3]);
+        // Aligned unit quaternions never average to ~0 unless the series turns by ~180° within
+        // the kernel; keep the raw sample then.
+        if c.norm() < 1e-6 {
+            *raw
+        } else {
+            UnitQuaternion::from_quaternion(c)
+        }
+    };
+    let edge = |i: usize| {
+        let mut acc = [0.0; 4];
+        for (k, w) in kernel.iter().enumerate() {
+            let v = &x[reflect(i as isize + k as isize - r as isize, n)];
+            (0..4).for_each(|c| acc[c] += w * v[c]);
+        }
+        acc
+    };
+    for i in 0..n {
+        let acc = if i < r || i + r >= n {
+            edge(i)
+        } else {
+            let mut acc = [0.0; 4];
+            for (w, v) in kernel.iter().zip(&x[i - r..=i + r]) {
+                (0..4).for_each(|c| acc[c] += w * v[c]);
             }
-        })
-        .collect()
+            acc
+        };
+        q[i] = finish(acc, &q[i]);
+    }
 }
 
 /// [`quat_gaussian`] as a fixed-lag causal stage for live use: each sample comes out `lag_samples()`
