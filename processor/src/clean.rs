@@ -229,8 +229,71 @@ pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
 /// one `.` that has digits on both sides); `*pos` moves past the comma. `None` if it is not one.
 #[inline]
 fn decimal_field(b: &[u8], pos: &mut usize) -> Option<f64> {
-    const POW10: [f64; 17] =
-        [1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15, 1e16];
+    if let Some((v, next)) = decimal_swar(b, *pos) {
+        *pos = next;
+        return Some(v);
+    }
+    decimal_scalar(b, pos)
+}
+
+const POW10: [f64; 17] = [1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15, 1e16];
+
+/// The value of up to 8 ASCII digits in the high bytes of `w` (little-endian, so the first digit
+/// read is the most significant), the low bytes being ASCII `0`: three multiply-shift steps combine
+/// digit pairs, then pairs of pairs, then quads.
+#[inline]
+fn eight_digits(w: u64) -> u64 {
+    let w = (w & 0x0f0f_0f0f_0f0f_0f0f).wrapping_mul(2561) >> 8;
+    let w = (w & 0x00ff_00ff_00ff_00ff).wrapping_mul(6_553_601) >> 16;
+    (w & 0x0000_ffff_0000_ffff).wrapping_mul(42_949_672_960_001) >> 32
+}
+
+/// The common short field (`d…d,` or `d…d.d…d,` with its comma within 8 bytes after an optional `-`)
+/// read 8 bytes at once: the digits are found with one mask, with no branch per byte. `None` for
+/// anything else, which [`decimal_scalar`] (the reference) then decides. The value is computed as
+/// the scalar path does, so the two agree bit for bit.
+#[inline]
+fn decimal_swar(b: &[u8], pos: usize) -> Option<(f64, usize)> {
+    let neg = b.get(pos) == Some(&b'-');
+    let start = pos + neg as usize;
+    let w = u64::from_le_bytes(b.get(start..start + 8)?.try_into().ok()?);
+    // Digit values 0–9 per byte; every other byte becomes > 9 and gets its high bit set below (a
+    // carry out of a byte ≥ 0x8a only reaches later bytes, never the first flagged one).
+    let d = w ^ 0x3030_3030_3030_3030;
+    let non_digit = (d.wrapping_add(0x7676_7676_7676_7676) | d) & 0x8080_8080_8080_8080;
+    let first = (non_digit.trailing_zeros() / 8) as usize;
+    if first == 0 || first >= 8 {
+        return None;
+    }
+    // The integer digits, bytes [0, first), moved to the high end.
+    let int = eight_digits(w << (8 * (8 - first)));
+    match b[start + first] {
+        b',' => {
+            let v = int as f64;
+            Some((if neg { -v } else { v }, start + first + 1))
+        }
+        b'.' if first <= 5 => {
+            let rest = non_digit & (u64::MAX << (8 * (first + 1)));
+            let second = (rest.trailing_zeros() / 8) as usize;
+            if second >= 8 || second == first + 1 || b[start + second] != b',' {
+                return None;
+            }
+            // The fraction digits, bytes [first + 1, second), moved to the high end alone.
+            let frac = second - first - 1;
+            let f = eight_digits((w << (8 * (8 - second))) & (u64::MAX << (8 * (8 - frac))));
+            let m = int * POW10_U[frac] + f;
+            let v = m as f64 / POW10[frac];
+            Some((if neg { -v } else { v }, start + second + 1))
+        }
+        _ => None,
+    }
+}
+
+const POW10_U: [u64; 8] = [1, 10, 100, 1000, 10_000, 100_000, 1_000_000, 10_000_000];
+
+/// [`decimal_field`] one byte at a time: the reference.
+#[inline]
+fn decimal_scalar(b: &[u8], pos: &mut usize) -> Option<f64> {
     let start = *pos;
     let mut i = start;
     let neg = b.get(i) == Some(&b'-');
@@ -660,6 +723,33 @@ mod tests {
             same_verdict(&line);
         }
         assert!(accepted > 10_000, "the fuzz should also exercise accepted lines ({accepted})");
+    }
+
+    #[test]
+    fn the_word_at_a_time_number_path_agrees_with_the_byte_path() {
+        let mut rng = crate::synth::Rng::new(8);
+        let alphabet = b"0123456789012345678901234567890123456789..--,,x";
+        let mut taken = 0;
+        for _ in 0..400_000 {
+            let len = (rng.next_u64() % 14) as usize;
+            let mut f: Vec<u8> = (0..len).map(|_| alphabet[(rng.next_u64() as usize) % alphabet.len()]).collect();
+            f.extend_from_slice(b",12345678,");
+            let mut p = 0;
+            let scalar = decimal_scalar(&f, &mut p).map(|v| (v.to_bits(), p));
+            if let Some((v, next)) = decimal_swar(&f, 0) {
+                taken += 1;
+                assert_eq!(Some((v.to_bits(), next)), scalar, "{:?}", String::from_utf8_lossy(&f));
+            }
+        }
+        for f in ["1,xxxxxxxx", "12.5,xxxxxx", "-0.25,xxxxx", "123456.7,xxxxx", "1.234567,xxxx", "9999999,xxxx", "-.5,xxxxxxxx"] {
+            let mut p = 0;
+            let scalar = decimal_scalar(f.as_bytes(), &mut p).map(|v| (v.to_bits(), p));
+            let swar = decimal_swar(f.as_bytes(), 0).map(|(v, n)| (v.to_bits(), n));
+            assert!(swar.is_none() || swar == scalar, "{f}: {swar:?} vs {scalar:?}");
+        }
+        assert_eq!(decimal_swar(b"-12.75,000", 0).map(|(v, n)| (v, n)), Some((-12.75, 7)));
+        assert_eq!(decimal_swar(b"12349,0000", 0), Some((12349.0, 6)));
+        assert!(taken > 20_000, "the fuzz should reach the word path often ({taken})");
     }
 
     #[test]

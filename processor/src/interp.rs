@@ -42,10 +42,13 @@ fn brackets<'a>(t: &'a [f64], at: &'a [f64]) -> impl Iterator<Item = (usize, f64
 
 /// The rotation series `(t, q)` SLERP-interpolated at the sorted times `at`, ends held.
 pub fn slerp_at(t: &[f64], q: &[Rot], at: &[f64]) -> Vec<Rot> {
-    if t.is_empty() {
-        return Vec::new();
-    }
-    brackets(t, at).map(|(j, s)| if s == 0.0 { q[j] } else { slerp(&q[j], &q[j + 1], s) }).collect()
+    slerp_iter(t, q, at).collect()
+}
+
+/// [`slerp_at`] one value at a time, without building the series (empty if `t` is).
+pub fn slerp_iter<'a>(t: &'a [f64], q: &'a [Rot], at: &'a [f64]) -> impl Iterator<Item = Rot> + 'a {
+    let at = if t.is_empty() { &[][..] } else { at };
+    brackets(t, at).map(|(j, s)| if s == 0.0 { q[j] } else { slerp(&q[j], &q[j + 1], s) })
 }
 
 /// The angle series `(t, e)` linearly interpolated per component at the sorted times `at`, ends held.

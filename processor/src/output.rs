@@ -207,6 +207,23 @@ pub fn push_fixed(buf: &mut Vec<u8>, v: f64, dec: u32) {
     buf.extend_from_slice(&o.b[..o.n]);
 }
 
+/// Rows ahead of the one being written whose node data is requested from memory early.
+const AHEAD: usize = 12;
+
+/// A hint that `*p` will be read soon (the merge walks up to 30 series at once, more streams than
+/// the hardware prefetcher follows; without it a third of the write stage waits for memory).
+#[inline(always)]
+fn prefetch<T>(p: Option<&T>) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(p) = p {
+        // SAFETY: a prefetch is only a hint: it never faults and has no effect on program state;
+        // SSE is part of the x86_64 baseline.
+        unsafe { core::arch::x86_64::_mm_prefetch::<{ core::arch::x86_64::_MM_HINT_T0 }>((p as *const T).cast()) }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
 /// Writes the output CSV, calling `progress(rows)` every few thousand rows.
 pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)) -> io::Result<()> {
     // Row order: by time, then node order. Each node's series is sorted: merge them.
@@ -236,6 +253,7 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
         let mut best: Option<(usize, f64)> = None;
         let mut ties = false;
         for (g, t) in stamps.iter().enumerate() {
+            prefetch(t.get(next[g] + 8 * AHEAD));
             if let Some(&t) = t.get(next[g]) {
                 match best {
                     Some((_, bt)) if t > bt => {}
@@ -263,6 +281,8 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
         for &i in &tied {
             let j = next[group_of[i]];
             let n = &p.nodes[i];
+            prefetch(n.q.get(j + AHEAD));
+            prefetch(n.euler.get(j + AHEAD));
             let q = n.q[j].quaternion();
             let e = n.euler[j];
             out.fixed::<3>(t);

@@ -6,7 +6,7 @@ use mocap_body::{Body, Rot};
 use realfft::RealFftPlanner;
 
 use crate::clean::Cleaned;
-use crate::interp::{latest_at, lerp_at, slerp_at, uniform_clock, unwrap_series};
+use crate::interp::{latest_at, lerp_at, slerp_at, slerp_iter, uniform_clock, unwrap_series};
 use crate::smooth::{fft_angles, gaussian_angles, quat_gaussian_in_place, OneEuroRot, SmoothSpec};
 use crate::tpose::{circular_mean, Calibration};
 
@@ -155,8 +155,8 @@ pub fn quat_relative_in_place(body: &Body, stamps: &[(usize, &[f64])], q: &mut [
         if stamps[p].0 == stamps[i].0 {
             child.iter_mut().zip(parent).for_each(|(c, qp)| *c = relative(qp, c));
         } else {
-            let qp = slerp_at(stamps[p].1, parent, stamps[i].1);
-            child.iter_mut().zip(&qp).for_each(|(c, qp)| *c = relative(qp, c));
+            let qp = slerp_iter(stamps[p].1, parent, stamps[i].1);
+            child.iter_mut().zip(qp).for_each(|(c, qp)| *c = relative(&qp, c));
         }
     }
 }
