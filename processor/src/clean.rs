@@ -747,7 +747,7 @@ mod tests {
             let swar = decimal_swar(f.as_bytes(), 0).map(|(v, n)| (v.to_bits(), n));
             assert!(swar.is_none() || swar == scalar, "{f}: {swar:?} vs {scalar:?}");
         }
-        assert_eq!(decimal_swar(b"-12.75,000", 0).map(|(v, n)| (v, n)), Some((-12.75, 7)));
+        assert_eq!(decimal_swar(b"-12.75,000", 0), Some((-12.75, 7)));
         assert_eq!(decimal_swar(b"12349,0000", 0), Some((12349.0, 6)));
         assert!(taken > 20_000, "the fuzz should reach the word path often ({taken})");
     }

@@ -38,144 +38,132 @@ fn digits8(n: u32) -> u64 {
     x + 0x3030_3030_3030_3030
 }
 
-/// Output bytes: a fixed buffer with a cursor, flushed by the caller when [`Out::full`]. Every
-/// number is written with at most two stores; the 64-byte tail reserve makes the 8-byte stores
-/// always fit.
-struct Out {
-    b: Vec<u8>,
-    n: usize,
+/// Whether `v` with `DEC` decimals takes the fast path of [`put_fixed`] (finite, `|v|·10^DEC` below
+/// 9·10^15, at most 7 decimals).
+#[inline]
+fn fast_ok<const DEC: usize>(v: f64) -> bool {
+    DEC <= 7 && v.abs() * POW[DEC] < 9.0e15
 }
 
-/// Flush threshold and the reserve beyond it (one row is far shorter than the reserve).
-const OUT_FLUSH: usize = 1 << 20;
-const OUT_RESERVE: usize = 4096;
+#[inline]
+fn put8(b: &mut [u8], at: usize, v: u64) {
+    b[at..at + 8].copy_from_slice(&v.to_le_bytes());
+}
 
-impl Out {
-    fn new() -> Out {
-        Out { b: vec![0; OUT_FLUSH + OUT_RESERVE], n: 0 }
+/// Writes `v` with `DEC` decimals at `b[n..]`, rounded half away from zero, never `-0`, and returns
+/// the new end. Needs [`fast_ok`] and 32 bytes of room (8-byte stores may write past the end).
+///
+/// The scaled value `m = round(|v|·10^DEC)` is written as its 8 (or 16) decimal digits at once
+/// ([`digits8`]), the leading zeros of the integer part shifted out, and the `.` spliced in with a
+/// second overlapping store. The cursor lives in a register: the caller keeps it in a local.
+#[inline(always)]
+fn put_fixed<const DEC: usize>(b: &mut [u8], mut n: usize, v: f64) -> usize {
+    debug_assert!(fast_ok::<DEC>(v));
+    let m = (v.abs() * POW[DEC] + 0.5) as u64;
+    if v < 0.0 && m != 0 {
+        b[n] = b'-';
+        n += 1;
     }
-    #[inline]
-    fn full(&self) -> bool {
-        self.n >= OUT_FLUSH
-    }
-    #[inline]
-    fn bytes(&mut self, s: &[u8]) {
-        if self.n + s.len() > self.b.len() {
-            self.b.resize(self.n + s.len() + OUT_RESERVE, 0);
-        }
-        self.b[self.n..self.n + s.len()].copy_from_slice(s);
-        self.n += s.len();
-    }
-    #[inline]
-    fn byte(&mut self, c: u8) {
-        self.bytes(&[c]);
-    }
-    #[inline]
-    fn put8(&mut self, at: usize, v: u64) {
-        self.b[at..at + 8].copy_from_slice(&v.to_le_bytes());
-    }
-    /// `v` with `DEC` decimals, rounded half away from zero, never `-0`.
-    ///
-    /// The scaled value `m = round(|v|·10^DEC)` is written as its 8 (or 16) decimal digits at once
-    /// ([`digits8`]), the leading zeros of the integer part shifted out, and the `.` spliced in with
-    /// a second overlapping store.
-    #[inline]
-    fn fixed<const DEC: usize>(&mut self, v: f64) {
-        let r = v.abs() * POW[DEC];
-        if DEC > 7 || !r.is_finite() || r >= 9.0e15 || self.n + 40 > self.b.len() {
-            return self.fixed_slow::<DEC>(v);
-        }
-        let m = (r + 0.5) as u64;
-        if v < 0.0 && m != 0 {
-            self.b[self.n] = b'-';
-            self.n += 1;
-        }
-        let int_width = 8 - DEC;
-        if m < 100_000_000 {
-            let d = digits8(m as u32);
-            // Leading '0' digits (the low bytes), keeping at least one integer digit.
-            let zeros = ((d ^ 0x3030_3030_3030_3030).trailing_zeros() / 8) as usize;
-            let skip = zeros.min(int_width - 1);
-            let int_count = int_width - skip;
-            self.put8(self.n, d >> (8 * skip));
-            if DEC > 0 {
-                self.b[self.n + int_count] = b'.';
-                self.put8(self.n + int_count + 1, d >> (8 * int_width));
-                self.n += int_count + 1 + DEC;
-            } else {
-                self.n += int_count;
-            }
+    let int_width = 8 - DEC;
+    if m < 100_000_000 {
+        let d = digits8(m as u32);
+        // Leading '0' digits (the low bytes), keeping at least one integer digit.
+        let zeros = ((d ^ 0x3030_3030_3030_3030).trailing_zeros() / 8) as usize;
+        let skip = zeros.min(int_width - 1);
+        let int_count = int_width - skip;
+        put8(b, n, d >> (8 * skip));
+        if DEC > 0 {
+            b[n + int_count] = b'.';
+            put8(b, n + int_count + 1, d >> (8 * int_width));
+            n + int_count + 1 + DEC
         } else {
-            // m < 9·10^15: the high part has 1–8 digits, the low part all 8.
-            let (hi, lo) = ((m / 100_000_000) as u32, (m % 100_000_000) as u32);
-            let hc = hi.ilog10() as usize + 1;
-            self.put8(self.n, digits8(hi) >> (8 * (8 - hc)));
-            self.n += hc;
-            let d = digits8(lo);
-            self.put8(self.n, d);
-            if DEC > 0 {
-                self.b[self.n + int_width] = b'.';
-                self.put8(self.n + int_width + 1, d >> (8 * int_width));
-                self.n += 9;
-            } else {
-                self.n += 8;
-            }
+            n + int_count
+        }
+    } else {
+        // m < 9·10^15: the high part has 1–8 digits, the low part all 8.
+        let (hi, lo) = ((m / 100_000_000) as u32, (m % 100_000_000) as u32);
+        let hc = hi.ilog10() as usize + 1;
+        put8(b, n, digits8(hi) >> (8 * (8 - hc)));
+        n += hc;
+        let d = digits8(lo);
+        put8(b, n, d);
+        if DEC > 0 {
+            b[n + int_width] = b'.';
+            put8(b, n + int_width + 1, d >> (8 * int_width));
+            n + 9
+        } else {
+            n + 8
         }
     }
+}
 
-    /// The general case (integer parts ≥ 10^8, more than 7 decimals, non-finite values): digit
-    /// pairs from a table; the standard formatter beyond 9·10^15.
-    fn fixed_slow<const DEC: usize>(&mut self, v: f64) {
-        let dec = DEC;
-        let r = v.abs() * POW[dec];
-        if !r.is_finite() || r >= 9.0e15 {
-            return self.bytes(format!("{v:.dec$}").as_bytes());
-        }
-        let m = (r + 0.5) as u64;
-        let neg = v < 0.0 && m != 0;
-        let p = const { 10u64.pow(DEC as u32) };
-        let (mut int, mut frac) = (m / p, m % p);
-        let mut tmp = [0u8; 40];
-        let mut i = tmp.len();
-        if dec > 0 {
-            let mut k = dec;
-            while k >= 2 {
-                i -= 2;
-                let two = (frac % 100) as usize * 2;
-                tmp[i..i + 2].copy_from_slice(&DIGITS2[two..two + 2]);
-                frac /= 100;
-                k -= 2;
-            }
-            if k == 1 {
-                i -= 1;
-                tmp[i] = b'0' + frac as u8;
-            }
-            i -= 1;
-            tmp[i] = b'.';
-        }
-        loop {
-            i -= 1;
-            tmp[i] = b'0' + (int % 10) as u8;
-            int /= 10;
-            if int == 0 {
-                break;
-            }
-        }
-        if neg {
-            i -= 1;
-            tmp[i] = b'-';
-        }
-        self.bytes(&tmp[i..]);
+/// The general case (more than 7 decimals, huge or non-finite values): digit pairs from a table;
+/// the standard formatter beyond 9·10^15. Same rounding as [`put_fixed`].
+#[cold]
+fn push_fixed_general(out: &mut Vec<u8>, v: f64, dec: usize) {
+    let r = v.abs() * POW[dec];
+    if !r.is_finite() || r >= 9.0e15 {
+        out.extend_from_slice(format!("{v:.dec$}").as_bytes());
+        return;
     }
-
-    /// A short name padded to 32 bytes: one fixed-size copy, then the cursor moves by its length.
-    #[inline]
-    fn name(&mut self, padded: &Padded, full: &str) {
-        if padded.1 > 32 || self.n + 32 > self.b.len() {
-            return self.bytes(full.as_bytes());
+    let m = (r + 0.5) as u64;
+    let neg = v < 0.0 && m != 0;
+    let p = 10u64.pow(dec as u32);
+    let (mut int, mut frac) = (m / p, m % p);
+    let mut tmp = [0u8; 40];
+    let mut i = tmp.len();
+    if dec > 0 {
+        let mut k = dec;
+        while k >= 2 {
+            i -= 2;
+            let two = (frac % 100) as usize * 2;
+            tmp[i..i + 2].copy_from_slice(&DIGITS2[two..two + 2]);
+            frac /= 100;
+            k -= 2;
         }
-        self.b[self.n..self.n + 32].copy_from_slice(&padded.0);
-        self.n += padded.1;
+        if k == 1 {
+            i -= 1;
+            tmp[i] = b'0' + frac as u8;
+        }
+        i -= 1;
+        tmp[i] = b'.';
+    }
+    loop {
+        i -= 1;
+        tmp[i] = b'0' + (int % 10) as u8;
+        int /= 10;
+        if int == 0 {
+            break;
+        }
+    }
+    if neg {
+        i -= 1;
+        tmp[i] = b'-';
+    }
+    out.extend_from_slice(&tmp[i..]);
+}
+
+/// Appends `v` with exactly `dec` decimals (≤ 9; rounded half away from zero), never `-0`.
+pub fn push_fixed(out: &mut Vec<u8>, v: f64, dec: u32) {
+    fn fast<const DEC: usize>(out: &mut Vec<u8>, v: f64) {
+        if fast_ok::<DEC>(v) {
+            let mut b = [0u8; 64];
+            let n = put_fixed::<DEC>(&mut b, 0, v);
+            out.extend_from_slice(&b[..n]);
+        } else {
+            push_fixed_general(out, v, DEC);
+        }
+    }
+    match dec.min(9) {
+        0 => fast::<0>(out, v),
+        1 => fast::<1>(out, v),
+        2 => fast::<2>(out, v),
+        3 => fast::<3>(out, v),
+        4 => fast::<4>(out, v),
+        5 => fast::<5>(out, v),
+        6 => fast::<6>(out, v),
+        7 => fast::<7>(out, v),
+        d => push_fixed_general(out, v, d as usize),
     }
 }
 
@@ -187,24 +175,6 @@ fn pad(s: &str) -> Padded {
     let n = s.len().min(32);
     b[..n].copy_from_slice(&s.as_bytes()[..n]);
     (b, if s.len() > 32 { usize::MAX } else { s.len() })
-}
-
-/// Appends `v` with exactly `dec` decimals (≤ 9; rounded half away from zero), never `-0`.
-pub fn push_fixed(buf: &mut Vec<u8>, v: f64, dec: u32) {
-    let mut o = Out { b: vec![0; 64], n: 0 };
-    match dec.min(9) {
-        0 => o.fixed::<0>(v),
-        1 => o.fixed::<1>(v),
-        2 => o.fixed::<2>(v),
-        3 => o.fixed::<3>(v),
-        4 => o.fixed::<4>(v),
-        5 => o.fixed::<5>(v),
-        6 => o.fixed::<6>(v),
-        7 => o.fixed::<7>(v),
-        8 => o.fixed::<8>(v),
-        _ => o.fixed::<9>(v),
-    }
-    buf.extend_from_slice(&o.b[..o.n]);
 }
 
 /// Rows ahead of the one being written whose node data is requested from memory early.
@@ -222,6 +192,62 @@ fn prefetch<T>(p: Option<&T>) {
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = p;
+}
+
+/// Output buffer size: flushed when a row ends past `FLUSH_AT`; `ROW_ROOM` more bytes hold the
+/// longest row the fast path writes (about 300) with the 8-byte stores' overhang.
+const FLUSH_AT: usize = 1 << 20;
+const ROW_ROOM: usize = 512;
+
+/// One row: `t_ms,node,parent,qw,qx,qy,qz,yaw,pitch,roll\n` at `b[n..]`, returning the new end, or
+/// `None` (nothing written) if a value or name needs the general path.
+#[inline(always)]
+fn put_row(b: &mut [u8], n: usize, t: f64, names: &(Padded, Padded), q: [f64; 4], e: [f64; 3]) -> Option<usize> {
+    let fast = names.0 .1 <= 32
+        && names.1 .1 <= 32
+        && fast_ok::<3>(t)
+        && q.iter().all(|&v| fast_ok::<7>(v))
+        && e.iter().all(|&v| fast_ok::<4>(v));
+    if !fast || n + ROW_ROOM > b.len() {
+        return None;
+    }
+    let mut n = put_fixed::<3>(b, n, t);
+    for name in [&names.0, &names.1] {
+        b[n] = b',';
+        b[n + 1..n + 33].copy_from_slice(&name.0);
+        n += 1 + name.1;
+    }
+    for v in q {
+        b[n] = b',';
+        n = put_fixed::<7>(b, n + 1, v);
+    }
+    for v in e {
+        b[n] = b',';
+        n = put_fixed::<4>(b, n + 1, v);
+    }
+    b[n] = b'\n';
+    Some(n + 1)
+}
+
+/// The same row through the general formatter (absurd values, names over 32 bytes).
+#[cold]
+fn general_row(t: f64, names: (&str, &str), q: [f64; 4], e: [f64; 3]) -> Vec<u8> {
+    let mut r = Vec::with_capacity(256);
+    push_fixed(&mut r, t, 3);
+    for name in [names.0, names.1] {
+        r.push(b',');
+        r.extend_from_slice(name.as_bytes());
+    }
+    for v in q {
+        r.push(b',');
+        push_fixed(&mut r, v, 7);
+    }
+    for v in e {
+        r.push(b',');
+        push_fixed(&mut r, v, 4);
+    }
+    r.push(b'\n');
+    r
 }
 
 /// Writes the output CSV, calling `progress(rows)` every few thousand rows.
@@ -244,9 +270,10 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
         nodes.iter().for_each(|&i| group_of[i] = g);
     }
     let mut next = vec![0usize; groups.len()];
-    let mut out = Out::new();
-    out.bytes(HEADER.as_bytes());
-    out.byte(b'\n');
+    let mut buf = vec![0u8; FLUSH_AT + ROW_ROOM];
+    buf[..HEADER.len()].copy_from_slice(HEADER.as_bytes());
+    buf[HEADER.len()] = b'\n';
+    let mut n = HEADER.len() + 1;
     let mut rows = 0u64;
     let mut tied: Vec<usize> = Vec::with_capacity(p.nodes.len());
     loop {
@@ -280,25 +307,27 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
         }
         for &i in &tied {
             let j = next[group_of[i]];
-            let n = &p.nodes[i];
-            prefetch(n.q.get(j + AHEAD));
-            prefetch(n.euler.get(j + AHEAD));
-            let q = n.q[j].quaternion();
-            let e = n.euler[j];
-            out.fixed::<3>(t);
-            out.byte(b',');
-            out.name(&padded[i].0, names[i].0);
-            out.byte(b',');
-            out.name(&padded[i].1, names[i].1);
-            for v in [q.w, q.i, q.j, q.k] {
-                out.byte(b',');
-                out.fixed::<7>(v);
+            let node = &p.nodes[i];
+            prefetch(node.q.get(j + AHEAD));
+            prefetch(node.euler.get(j + AHEAD));
+            let q = node.q[j].quaternion();
+            let (q, e) = ([q.w, q.i, q.j, q.k], node.euler[j]);
+            match put_row(&mut buf, n, t, &padded[i], q, e) {
+                Some(end) => n = end,
+                None => {
+                    let row = general_row(t, names[i], q, e);
+                    if n + row.len() > buf.len() {
+                        w.write_all(&buf[..n])?;
+                        n = 0;
+                    }
+                    if row.len() > buf.len() {
+                        w.write_all(&row)?;
+                    } else {
+                        buf[n..n + row.len()].copy_from_slice(&row);
+                        n += row.len();
+                    }
+                }
             }
-            for v in e {
-                out.byte(b',');
-                out.fixed::<4>(v);
-            }
-            out.byte(b'\n');
             rows += 1;
         }
         for (g, ts) in stamps.iter().enumerate() {
@@ -306,13 +335,13 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
                 next[g] += 1;
             }
         }
-        if out.full() {
-            w.write_all(&out.b[..out.n])?;
-            out.n = 0;
+        if n >= FLUSH_AT {
+            w.write_all(&buf[..n])?;
+            n = 0;
             progress(rows);
         }
     }
-    w.write_all(&out.b[..out.n])?;
+    w.write_all(&buf[..n])?;
     progress(rows);
     w.flush()
 }
@@ -402,18 +431,18 @@ mod tests {
     fn fast_and_general_paths_agree_digit_for_digit() {
         // The same rounding (half away from zero on v·10^dec) either way; only the digit emission differs.
         let mut rng = crate::synth::Rng::new(12);
+        fn one<const DEC: usize>(v: f64) {
+            let mut fast = Vec::new();
+            push_fixed(&mut fast, v, DEC as u32);
+            let mut general = Vec::new();
+            push_fixed_general(&mut general, v, DEC);
+            assert_eq!(String::from_utf8_lossy(&fast), String::from_utf8_lossy(&general), "{v} with {DEC}");
+        }
         let both = |v: f64| {
-            let mut a = Out { b: vec![0; 64], n: 0 };
-            let mut b = Out { b: vec![0; 64], n: 0 };
-            a.fixed::<3>(v);
-            b.fixed_slow::<3>(v);
-            a.fixed::<4>(v);
-            b.fixed_slow::<4>(v);
-            a.fixed::<7>(v);
-            b.fixed_slow::<7>(v);
-            a.fixed::<0>(v);
-            b.fixed_slow::<0>(v);
-            assert_eq!(String::from_utf8_lossy(&a.b[..a.n]), String::from_utf8_lossy(&b.b[..b.n]), "{v}");
+            one::<0>(v);
+            one::<3>(v);
+            one::<4>(v);
+            one::<7>(v);
         };
         for _ in 0..100_000 {
             let v = (rng.uniform() - 0.5) * 10f64.powi((rng.next_u64() % 10) as i32);
@@ -429,12 +458,30 @@ mod tests {
     }
 
     #[test]
-    fn long_names_are_written_whole() {
-        let mut o = Out::new();
+    fn absurd_rows_take_the_general_path_with_the_same_layout() {
+        use crate::pipeline::{NodeTrack, Processed};
         let long = "N".repeat(40);
-        o.name(&pad(&long), &long);
-        o.name(&pad("N0_0"), "N0_0");
-        assert_eq!(String::from_utf8_lossy(&o.b[..o.n]), format!("{long}N0_0"));
+        let p = Processed {
+            nodes: vec![NodeTrack {
+                id: long.clone(),
+                parent: None,
+                t_ms: vec![0.0, 1.5, 2.0],
+                q: vec![mocap_body::Rot::identity(); 3],
+                euler: vec![[1e300, f64::NAN, -2.5], [1e17, 0.0, 0.0], [1.0, 2.0, 3.0]],
+                raw: None,
+            }],
+            ignored_sous: vec![],
+            calibration: None,
+        };
+        let mut out = Vec::new();
+        write_csv(&p, &mut out, &mut |_| {}).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        let rows: Vec<&str> = text.lines().skip(1).collect();
+        assert_eq!(rows.len(), 3);
+        let q = "1.0000000,0.0000000,0.0000000,0.0000000";
+        assert_eq!(rows[0], format!("0.000,{long},,{q},{:.4},NaN,-2.5000", 1e300));
+        assert_eq!(rows[1], format!("1.500,{long},,{q},{:.4},0.0000,0.0000", 1e17));
+        assert_eq!(rows[2], format!("2.000,{long},,{q},1.0000,2.0000,3.0000"));
     }
 
     #[test]
