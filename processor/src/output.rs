@@ -199,19 +199,33 @@ fn prefetch<T>(p: Option<&T>) {
 const FLUSH_AT: usize = 1 << 20;
 const ROW_ROOM: usize = 512;
 
+/// The time column of one instant, formatted once for all its rows (a [`Padded`] text;
+/// `usize::MAX` long when it needs the general formatter).
+fn time_text(t: f64) -> Padded {
+    let mut b = [0u8; 64];
+    if !fast_ok::<3>(t) {
+        return ([0; 32], usize::MAX);
+    }
+    let n = put_fixed::<3>(&mut b, 0, t);
+    let mut p = [0u8; 32];
+    p.copy_from_slice(&b[..32]);
+    (p, if n <= 32 { n } else { usize::MAX })
+}
+
 /// One row: `t_ms,node,parent,qw,qx,qy,qz,yaw,pitch,roll\n` at `b[n..]`, returning the new end, or
 /// `None` (nothing written) if a value or name needs the general path.
 #[inline(always)]
-fn put_row(b: &mut [u8], n: usize, t: f64, names: &(Padded, Padded), q: [f64; 4], e: [f64; 3]) -> Option<usize> {
-    let fast = names.0 .1 <= 32
+fn put_row(b: &mut [u8], n: usize, t: &Padded, names: &(Padded, Padded), q: [f64; 4], e: [f64; 3]) -> Option<usize> {
+    let fast = t.1 <= 32
+        && names.0 .1 <= 32
         && names.1 .1 <= 32
-        && fast_ok::<3>(t)
         && q.iter().all(|&v| fast_ok::<7>(v))
         && e.iter().all(|&v| fast_ok::<4>(v));
     if !fast || n + ROW_ROOM > b.len() {
         return None;
     }
-    let mut n = put_fixed::<3>(b, n, t);
+    b[n..n + 32].copy_from_slice(&t.0);
+    let mut n = n + t.1;
     for name in [&names.0, &names.1] {
         b[n] = b',';
         b[n + 1..n + 33].copy_from_slice(&name.0);
@@ -305,6 +319,7 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
         } else {
             tied.extend_from_slice(&groups[g0]);
         }
+        let t_text = time_text(t);
         for &i in &tied {
             let j = next[group_of[i]];
             let node = &p.nodes[i];
@@ -312,7 +327,7 @@ pub fn write_csv(p: &Processed, w: &mut dyn Write, progress: &mut dyn FnMut(u64)
             prefetch(node.euler.get(j + AHEAD));
             let q = node.q[j].quaternion();
             let (q, e) = ([q.w, q.i, q.j, q.k], node.euler[j]);
-            match put_row(&mut buf, n, t, &padded[i], q, e) {
+            match put_row(&mut buf, n, &t_text, &padded[i], q, e) {
                 Some(end) => n = end,
                 None => {
                     let row = general_row(t, names[i], q, e);
