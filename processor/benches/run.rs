@@ -29,6 +29,18 @@ fn children_cpu_s() -> Option<f64> {
     Some((cu + cs) / 100.0)
 }
 
+/// A writer that only counts bytes.
+struct Counting(usize);
+impl std::io::Write for Counting {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.0 += b.len();
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -88,13 +100,14 @@ fn bench_run(runs: usize) {
         let t = Instant::now();
         let p = process(&c, &Body::table1(), &PipelineConfig::default(), &mut Quiet).unwrap();
         t_proc = t_proc.min(t.elapsed().as_secs_f64());
+        // Into a counting sink: the formatting alone, not the page faults of a 97 MB buffer.
         let t = Instant::now();
-        let mut sink = Vec::with_capacity(128 << 20);
+        let mut sink = Counting(0);
         mocap_process::output::write_csv(&p, &mut sink, &mut |_| {}).unwrap();
         t_fmt = t_fmt.min(t.elapsed().as_secs_f64());
-        mb = sink.len() as f64 / 1e6;
+        mb = sink.0 as f64 / 1e6;
     }
-    println!("in process (best of 3): read {t_read:.3} s, clean {t_clean:.3} s, relative+smooth+unwrap {t_proc:.3} s, format CSV {t_fmt:.3} s ({mb:.0} MB)");
+    println!("in process (best of 3; the binary streams its input in 256 KB chunks and is single-threaded): read {t_read:.3} s, clean {t_clean:.3} s, absolute+relative+smooth+unwrap {t_proc:.3} s, format CSV {t_fmt:.3} s ({mb:.0} MB)");
 
     // The thesis-style Python baseline on the same file, now.
     let py = std::env::var("MOCAP_PYTHON").unwrap_or_else(|_| "python3".into());
@@ -245,7 +258,7 @@ fn main() {
             for _ in 0..3 {
                 let c = clean_bytes(&data, "hour.csv", &CleanOptions::default()).unwrap();
                 let p = process(&c, &Body::table1(), &PipelineConfig::default(), &mut Quiet).unwrap();
-                let mut sink = Vec::with_capacity(128 << 20);
+                let mut sink = Counting(0);
                 mocap_process::output::write_csv(&p, &mut sink, &mut |_| {}).unwrap();
             }
         }
