@@ -14,13 +14,24 @@ use mocap_fusion::{
 use mocap_wire::line::{format_v1, format_v2, parse_line};
 use sou_firmware_tests::{firmware_dir, have};
 
+/// The host build of the core, compiled once per test process: the tests run in parallel, and
+/// rebuilding one path while another test executes it fails with "text file busy".
 fn host_binary() -> Option<PathBuf> {
+    static BUILT: std::sync::OnceLock<Option<PathBuf>> = std::sync::OnceLock::new();
+    BUILT.get_or_init(build_host_binary).clone()
+}
+
+fn build_host_binary() -> Option<PathBuf> {
     if !have("g++") {
         eprintln!("SKIP: g++ not found; the firmware's host tests need it");
         return None;
     }
     let fw = firmware_dir();
-    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sou_host");
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    // Built under a name of this process, then renamed into place: a test binary of an earlier
+    // run that is still executing the old file is not disturbed either.
+    let tmp = dir.join(format!("sou_host.{}", std::process::id()));
+    let out = dir.join("sou_host");
     let st = Command::new("g++")
         .args([
             "-O2",
@@ -30,13 +41,14 @@ fn host_binary() -> Option<PathBuf> {
             "-ffp-contract=off",
             "-o",
         ])
-        .arg(&out)
+        .arg(&tmp)
         .arg(fw.join("host/sou_host.cpp"))
         .arg(fw.join("sou/madgwick.cpp"))
         .arg(fw.join("sou/souline.cpp"))
         .status()
         .expect("g++");
     assert!(st.success(), "g++ failed to build the host core");
+    std::fs::rename(&tmp, &out).expect("move the host core into place");
     Some(out)
 }
 
