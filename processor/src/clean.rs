@@ -184,6 +184,17 @@ fn sou_index(sous: &mut Vec<SouSeries>, id: &str) -> usize {
     }
 }
 
+/// The wire crate's v1 ranges for field `k` of `y1,p1,r1,y2,p2,r2`: yaw ∈ [0, 360], pitch ∈
+/// [−90, 90], roll ∈ [−180, 180].
+#[inline]
+fn angle_in_range(k: usize, x: f64) -> bool {
+    match k % 3 {
+        0 => (0.0..=360.0).contains(&x),
+        1 => (-90.0..=90.0).contains(&x),
+        _ => (-180.0..=180.0).contains(&x),
+    }
+}
+
 /// The fast path for a valid v1 line (`SOU,y1,p1,r1,y2,p2,r2`): the same rules as
 /// [`mocap_wire::line::parse_line`] (numbers through its [`parse_decimal`]), without allocating.
 /// `None` for anything else; the caller then asks `parse_line` for the reason.
@@ -198,12 +209,7 @@ pub fn fast_v1(rest: &[u8]) -> Option<(&str, [f64; 6])> {
     let mut a = [0.0; 6];
     for (k, v) in a.iter_mut().enumerate() {
         let x = parse_decimal(f.next()?).ok()?;
-        let ok = match k % 3 {
-            0 => (0.0..=360.0).contains(&x),
-            1 => (-90.0..=90.0).contains(&x),
-            _ => (-180.0..=180.0).contains(&x),
-        };
-        if !ok {
+        if !angle_in_range(k, x) {
             return None;
         }
         *v = x;
@@ -360,12 +366,7 @@ pub fn fast_line(line: &[u8]) -> Option<(f64, &[u8], [f64; 6])> {
             return None; // fewer than six numbers
         }
         let x = decimal_field(line, &mut pos)?;
-        let ok = match k % 3 {
-            0 => (0.0..=360.0).contains(&x),
-            1 => (-90.0..=90.0).contains(&x),
-            _ => (-180.0..=180.0).contains(&x),
-        };
-        if !ok {
+        if !angle_in_range(k, x) {
             return None;
         }
         *v = x;
