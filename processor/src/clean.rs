@@ -275,8 +275,7 @@ fn decimal_swar(b: &[u8], pos: usize) -> Option<(f64, usize)> {
     let int = eight_digits(w << (8 * (8 - first)));
     match b[start + first] {
         b',' => {
-            let v = int as f64;
-            Some((if neg { -v } else { v }, start + first + 1))
+            Some((with_sign(int as f64, neg), start + first + 1))
         }
         b'.' if first <= 5 => {
             let rest = non_digit & (u64::MAX << (8 * (first + 1)));
@@ -288,11 +287,16 @@ fn decimal_swar(b: &[u8], pos: usize) -> Option<(f64, usize)> {
             let frac = second - first - 1;
             let f = eight_digits((w << (8 * (8 - second))) & (u64::MAX << (8 * (8 - frac))));
             let m = int * POW10_U[frac] + f;
-            let v = m as f64 / POW10[frac];
-            Some((if neg { -v } else { v }, start + second + 1))
+            Some((with_sign(m as f64 / POW10[frac], neg), start + second + 1))
         }
         _ => None,
     }
+}
+
+/// `-v` when `neg` (v ≥ +0 here, so setting the sign bit is negation), without a branch.
+#[inline]
+fn with_sign(v: f64, neg: bool) -> f64 {
+    f64::from_bits(v.to_bits() | (neg as u64) << 63)
 }
 
 const POW10_U: [u64; 8] = [1, 10, 100, 1000, 10_000, 100_000, 1_000_000, 10_000_000];

@@ -60,10 +60,10 @@ fn put8(b: &mut [u8], at: usize, v: u64) {
 fn put_fixed<const DEC: usize>(b: &mut [u8], mut n: usize, v: f64) -> usize {
     debug_assert!(fast_ok::<DEC>(v));
     let m = (v.abs() * POW[DEC] + 0.5) as u64;
-    if v < 0.0 && m != 0 {
-        b[n] = b'-';
-        n += 1;
-    }
+    // The sign without a branch (signs of angles and quaternion components are a coin toss, and a
+    // mispredicted branch per number cost more than the digits).
+    b[n] = b'-';
+    n += (v < 0.0 && m != 0) as usize;
     let int_width = 8 - DEC;
     if m < 100_000_000 {
         let d = digits8(m as u32);
