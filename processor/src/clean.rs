@@ -258,7 +258,7 @@ fn eight_digits(w: u64) -> u64 {
 /// read 8 bytes at once: the digits are found with one mask, with no branch per byte. `None` for
 /// anything else, which [`decimal_scalar`] (the reference) then decides. The value is computed as
 /// the scalar path does, so the two agree bit for bit.
-#[inline]
+#[inline(always)]
 fn decimal_swar(b: &[u8], pos: usize) -> Option<(f64, usize)> {
     let neg = b.get(pos) == Some(&b'-');
     let start = pos + neg as usize;
@@ -274,11 +274,10 @@ fn decimal_swar(b: &[u8], pos: usize) -> Option<(f64, usize)> {
     // The integer digits, bytes [0, first), moved to the high end.
     let int = eight_digits(w << (8 * (8 - first)));
     match b[start + first] {
-        b',' => {
-            Some((with_sign(int as f64, neg), start + first + 1))
-        }
+        b',' => Some((with_sign(int as f64, neg), start + first + 1)),
         b'.' if first <= 5 => {
-            let rest = non_digit & (u64::MAX << (8 * (first + 1)));
+            // The flags after the dot's: the lowest set bit cleared (no dependency on `first`).
+            let rest = non_digit & non_digit.wrapping_sub(1);
             let second = (rest.trailing_zeros() / 8) as usize;
             if second >= 8 || second == first + 1 || b[start + second] != b',' {
                 return None;
