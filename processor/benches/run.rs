@@ -1,7 +1,7 @@
 //! Benchmarks and measurements (not timed tests). `cargo bench -p mocap-process --bench run -- MODE`:
 //!
 //! * `run` (default): renders one hour of 6 SOUs at ~26 Hz (≈561 k lines), runs the release binary
-//!   `mocap-process run FILE -o OUT` with default stages N times and prints the median wall time,
+//!   `mocap-process run FILE -o OUT` with default stages N times (each into a fresh file, synced before) and prints the median wall time,
 //!   an in-process stage breakdown, and the thesis-style Python baseline (`benches/baseline.py`, run
 //!   with `$MOCAP_PYTHON` or `python3`, needs pandas + scipy) timed on the same file in the same run.
 //! * `smoothing`: mean error against truth of every smoothing option on the synthetic rig (how the
@@ -41,6 +41,15 @@ impl std::io::Write for Counting {
     }
 }
 
+/// Before each timed run (Rust and Python alike): the previous output removed and the file system
+/// synced, outside the timing. Otherwise every run after the first also pays for truncating the
+/// last run's 97 MB and competes with its writeback (nine runs dirty ~900 MB in seconds), which
+/// measures the loop, not one `run`.
+fn fresh_output(path: &Path) {
+    let _ = std::fs::remove_file(path);
+    let _ = Command::new("sync").status();
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -69,6 +78,7 @@ fn bench_run(runs: usize) {
     let mut times = Vec::new();
     let mut cpu = Vec::new();
     for _ in 0..runs {
+        fresh_output(&out);
         let c0 = children_cpu_s();
         let t = Instant::now();
         let st = Command::new(bin).arg("run").arg(&input).arg("-o").arg(&out).status().expect("run the binary");
@@ -117,6 +127,7 @@ fn bench_run(runs: usize) {
     let mut pcpu = Vec::new();
     let pruns = std::env::var("MOCAP_PY_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(3usize);
     for _ in 0..pruns {
+        fresh_output(&py_out);
         let c0 = children_cpu_s();
         let t = Instant::now();
         match Command::new(&py).arg(&script).arg(&input).arg(&py_out).status() {
