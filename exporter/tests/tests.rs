@@ -530,11 +530,7 @@ fn addon_receives_live_frames() {
         .arg("-e")
         .arg(&z)
         .arg(&addons)));
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = mocap_tests::unused_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let mut publisher = sandbox(
         Command::new("timeout")
@@ -656,11 +652,7 @@ fn blender_binary_script_render_and_addon() {
         .arg("-e")
         .arg(&z)
         .arg(&addons)));
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = mocap_tests::unused_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let pub_py = bpy().cloned().unwrap_or_else(|| PathBuf::from("python3"));
     let mut publisher = sandbox(

@@ -125,6 +125,22 @@ fn unique(p: &Path) -> PathBuf {
     }
 }
 
+/// A loopback TCP port that is free now and lies below the kernel's ephemeral range (32768–60999 by
+/// default), so that no outgoing connection of a parallel test can be given it between this check and
+/// the bind of the node started right after (an ephemeral port from `bind(0)` could be).
+pub fn unused_port() -> u16 {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
+    let mut x = (std::process::id() as u64) << 32 | nanos as u64;
+    for _ in 0..2000 {
+        x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        let port = 20_000 + ((x >> 33) % 12_000) as u16;
+        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+            return port;
+        }
+    }
+    panic!("no free loopback port in 20000..32000");
+}
+
 /// A Zenoh peer on loopback (multicast scouting off, an ephemeral port) and the locator others
 /// connect to.
 pub async fn loopback_session() -> (zenoh::Session, String) {

@@ -8,7 +8,7 @@ use std::process::Command;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use mocap_tests::{eventually, query_json, Proc};
+use mocap_tests::{eventually, query_json, unused_port, Proc};
 
 fn deploy_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("deploy")
@@ -42,10 +42,6 @@ fn make_certs(out: &Path, port: u16, nodes: &[&str]) {
         .output()
         .expect("running make-certs.sh");
     assert!(o.status.success(), "make-certs.sh failed: {}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 /// A client session from the rendered config `out/<node>.json5`, with `tweaks` (key, JSON5 value) on
@@ -99,7 +95,7 @@ async fn only_authorised_nodes_subscribe_and_only_the_bridge_publishes_raw() {
     let d = dir.path();
     let certs = d.join("certs");
     let rogue = d.join("rogue");
-    let port = free_port();
+    let port = unused_port();
     // `intruder` gets a valid certificate and password but is not named by the ACL.
     make_certs(&certs, port, &["bridge", "recorder", "processor", "watch", "intruder"]);
     // Another CA: a certificate that looks right (CN=recorder) but is not ours.
