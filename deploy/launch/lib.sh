@@ -32,10 +32,19 @@ need_bin() {
   done
 }
 
+# If this script itself dies without stopping its nodes (SIGKILL, OOM killer), each node gets a
+# SIGTERM from the kernel (its clean stop) instead of running on orphaned: setpriv (util-linux) sets
+# the parent-death signal, which survives the exec of the node. Without setpriv: plain setsid.
+if command -v setpriv >/dev/null 2>&1; then
+  on_parent_death=(setpriv --pdeathsig TERM)
+else
+  on_parent_death=()
+fi
+
 # start NAME COMMAND... : runs COMMAND in the background, stdout → $logdir/NAME.out, stderr → $logdir/NAME.log.
 start() {
   local name="$1"; shift
-  setsid "$@" > "$logdir/$name.out" 2> "$logdir/$name.log" < /dev/null &
+  setsid "${on_parent_death[@]}" "$@" > "$logdir/$name.out" 2> "$logdir/$name.log" < /dev/null &
   node_names+=("$name")
   node_pids+=("$!")
   echo "launch: pid $name $!"

@@ -200,6 +200,34 @@ fn live_chain_stops_everything_on_sigint_and_when_a_node_dies() {
     assert_nothing_left(&lines, dir.path());
 }
 
+#[test]
+fn nodes_stop_when_the_launch_script_is_killed() {
+    // SIGKILL gives the script no chance to stop anything: the kernel's parent-death signal must.
+    if Command::new("setpriv").arg("--help").output().is_err() {
+        eprintln!("SKIP: setpriv (util-linux) not found; launch scripts then cannot stop nodes on their own death");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path().join("logs");
+    let err = dir.path().join("live.stderr");
+    let mut l = Launch::start("live.sh", &["--sim", "3", "--local", "--rig", "ltest4", "--logs", logs.to_str().unwrap()], &err);
+    assert!(l.wait_line("launch: ready", Duration::from_secs(60)), "never ready:\n{}\n{}", l.seen.join("\n"), stderr_of(&err));
+    let nodes = pids(&l.seen);
+    assert_eq!(nodes.len(), 4, "{:?}", l.seen);
+    l.signal(nix::sys::signal::Signal::SIGKILL);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while nodes.iter().any(|(_, p)| alive(*p)) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let left: Vec<&(String, i32)> = nodes.iter().filter(|(_, p)| alive(*p)).collect();
+    assert!(left.is_empty(), "nodes still running 20 s after their launch script was killed: {left:?}");
+    // They stopped cleanly (SIGTERM is their clean stop): the bridge says so in its log.
+    let bridge_log = std::fs::read_to_string(logs.join("sou-bridge.log")).unwrap_or_default();
+    assert!(bridge_log.to_lowercase().contains("stop"), "the bridge's log shows no clean stop:\n{bridge_log}");
+    let (_, lines) = l.finish(Duration::from_secs(10));
+    assert_nothing_left(&lines, dir.path());
+}
+
 /// record.sh for two rigs on one network (rig B joins rig A's), then offline.sh on rig A's session:
 /// each recorder holds only its own rig's samples, and the offline chain leaves its outputs.
 #[test]
