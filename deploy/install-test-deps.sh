@@ -19,7 +19,7 @@ apt_pkgs=(
   gcc-avr avr-libc arduino-core-avr binutils-avr   # firmware build
   simavr libsimavr-dev libelf-dev pkg-config       # firmware in the loop
   g++ make                   # firmware host tests
-  procps util-linux coreutils                      # launch tests: pgrep, setsid, mount, timeout
+  procps util-linux coreutils                      # launch tests: pgrep, setsid, setpriv, mount, timeout
   blender libegl-mesa0 libgl1-mesa-dri             # Blender 3.4 (Debian) for the exporter's 3.4 checks
 )
 missing=()
