@@ -38,7 +38,7 @@ while [ $# -gt 0 ]; do
     --tpose) tpose="$2"; shift 2 ;;
     --watch) watch=1; shift ;;
     --seconds) seconds="$2"; shift 2 ;;
-    --local) local_port=$(( 20000 + RANDOM % 20000 )); shift ;;
+    --local) local_port=$(( 20000 + RANDOM % 12000 )); shift ;;
     --join) join="$2"; shift 2 ;;
     -c|--config) config="$2"; shift 2 ;;
     --logs) logdir="$2"; shift 2 ;;

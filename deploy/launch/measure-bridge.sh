@@ -27,7 +27,7 @@ trap cleanup EXIT
 echo "sous rate_hz cpu_pct rss_kib rss_peak_kib lines_per_s"
 for n in "${counts[@]}"; do
   d="$(mktemp -d /tmp/mocap-measure.XXXXXX)"
-  port=$(( 20000 + RANDOM % 20000 ))
+  port=$(( 20000 + RANDOM % 12000 ))
   "$bin/sou-sim" --count "$n" --rate "$rate" --dir "$d" --boot 0.2 > /dev/null 2> "$d/sim.log" & sim=$!
   "$bin/sou-bridge" --rig measure --port "$d/ttySOU*" --log "$d/table4.log" \
     --listen "tcp/127.0.0.1:$port" --no-multicast-scouting 2> "$d/bridge.log" & br=$!

@@ -35,7 +35,7 @@ while [ $# -gt 0 ]; do
     --recorder) recorder="$2"; shift 2 ;;
     --session) session="$2"; shift 2 ;;
     --seconds) seconds="$2"; shift 2 ;;
-    --local) local_port=$(( 20000 + RANDOM % 20000 )); shift ;;
+    --local) local_port=$(( 20000 + RANDOM % 12000 )); shift ;;
     --join) join="$2"; shift 2 ;;
     -c|--config) config="$2"; shift 2 ;;
     --logs) logdir="$2"; shift 2 ;;
