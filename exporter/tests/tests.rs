@@ -510,6 +510,37 @@ fn workbench_render_writes_a_png() {
     assert_eq!((w, h), (480, 600));
 }
 
+/// Extracts the add-on zip into `dir/addons` with `py -m zipfile`, as a user's Blender would.
+fn extract_addon(py: &Path, zip: &Path, dir: &Path) -> PathBuf {
+    let addons = dir.join("addons");
+    ok(&run(Command::new(py).arg("-m").arg("zipfile").arg("-e").arg(zip).arg(&addons)));
+    addons
+}
+
+type Lines = std::io::Lines<BufReader<std::process::ChildStdout>>;
+
+/// `tests/py/publisher.py` under `py`, publishing the frames of `json` as rig `rig` on a free
+/// loopback port; returns once it says LISTENING, with its remaining stdout and the endpoint.
+fn start_publisher(py: &Path, rig: &str, json: &Path, addons: &Path) -> (std::process::Child, Lines, String) {
+    let endpoint = format!("tcp/127.0.0.1:{}", mocap_tests::unused_port());
+    let mut publisher = sandbox(
+        Command::new("timeout")
+            .arg("120")
+            .arg(py)
+            .arg(py_dir().join("publisher.py"))
+            .arg(&endpoint)
+            .arg(rig)
+            .arg(json)
+            .arg(addons),
+    )
+    .stdout(Stdio::piped())
+    .spawn()
+    .unwrap();
+    let mut lines = BufReader::new(publisher.stdout.take().unwrap()).lines();
+    assert_eq!(lines.next().unwrap().unwrap(), "LISTENING");
+    (publisher, lines, endpoint)
+}
+
 #[test]
 fn addon_receives_live_frames() {
     let py = need_bpy!("addon_receives_live_frames");
@@ -523,30 +554,8 @@ fn addon_receives_live_frames() {
     // Install the add-on from its zip, as a user would.
     let z = d.join("mocap_live.zip");
     ok(&cli(&[&"addon-zip", &"-o", &z]));
-    let addons = d.join("addons");
-    ok(&run(Command::new(py)
-        .arg("-m")
-        .arg("zipfile")
-        .arg("-e")
-        .arg(&z)
-        .arg(&addons)));
-    let port = mocap_tests::unused_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut publisher = sandbox(
-        Command::new("timeout")
-            .arg("120")
-            .arg(py)
-            .arg(py_dir().join("publisher.py"))
-            .arg(&endpoint)
-            .arg("testrig")
-            .arg(&f.json)
-            .arg(&addons),
-    )
-    .stdout(Stdio::piped())
-    .spawn()
-    .unwrap();
-    let mut lines = BufReader::new(publisher.stdout.take().unwrap()).lines();
-    assert_eq!(lines.next().unwrap().unwrap(), "LISTENING");
+    let addons = extract_addon(py, &z, &d);
+    let (mut publisher, lines, endpoint) = start_publisher(py, "testrig", &f.json, &addons);
     let o = python(
         py,
         &py_dir().join("addon_live.py"),
@@ -645,31 +654,9 @@ fn blender_binary_script_render_and_addon() {
     if !probe.status.success() {
         return eprintln!("SKIP live part: the blender binary's Python cannot import zenoh (set PYTHONPATH to a folder holding it)");
     }
-    let addons = d.join("addons");
-    ok(&run(Command::new("python3")
-        .arg("-m")
-        .arg("zipfile")
-        .arg("-e")
-        .arg(&z)
-        .arg(&addons)));
-    let port = mocap_tests::unused_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let addons = extract_addon(Path::new("python3"), &z, &d);
     let pub_py = bpy().cloned().unwrap_or_else(|| PathBuf::from("python3"));
-    let mut publisher = sandbox(
-        Command::new("timeout")
-            .arg("120")
-            .arg(pub_py)
-            .arg(py_dir().join("publisher.py"))
-            .arg(&endpoint)
-            .arg("binrig")
-            .arg(&f.json)
-            .arg(&addons),
-    )
-    .stdout(Stdio::piped())
-    .spawn()
-    .unwrap();
-    let mut lines = BufReader::new(publisher.stdout.take().unwrap()).lines();
-    assert_eq!(lines.next().unwrap().unwrap(), "LISTENING");
+    let (mut publisher, _lines, endpoint) = start_publisher(&pub_py, "binrig", &f.json, &addons);
     let o = blender_bin(
         None,
         &py_dir().join("addon_live.py"),

@@ -215,9 +215,6 @@ pub fn read_log(path: &Path) -> anyhow::Result<LogContents> {
             Some(Ok(record)) => {
                 use mcap::records::Record;
                 match record {
-                    Record::Channel(c) => {
-                        channels.insert(c.id, c.topic.clone());
-                    }
                     Record::Chunk { header, data } => {
                         let chunk = mcap::read::ChunkReader::new(header, &data);
                         let chunk = match chunk {
@@ -243,34 +240,34 @@ pub fn read_log(path: &Path) -> anyhow::Result<LogContents> {
                             break;
                         }
                         for r in records {
-                            match r {
-                                Record::Channel(c) => {
-                                    channels.insert(c.id, c.topic.clone());
-                                }
-                                Record::Message { header, data } => {
-                                    let key = channels.get(&header.channel_id).cloned().unwrap_or_default();
-                                    match decode::<SouSample>(&data) {
-                                        Ok(s) => out.samples.push((key, s)),
-                                        Err(_) => out.undecodable += 1,
-                                    }
-                                }
-                                _ => {}
-                            }
+                            take_record(r, &mut channels, &mut out);
                         }
                     }
-                    Record::Message { header, data } => {
-                        let key = channels.get(&header.channel_id).cloned().unwrap_or_default();
-                        match decode::<SouSample>(&data) {
-                            Ok(s) => out.samples.push((key, s)),
-                            Err(_) => out.undecodable += 1,
-                        }
-                    }
-                    _ => {}
+                    other => take_record(other, &mut channels, &mut out),
                 }
             }
         }
     }
     Ok(out)
+}
+
+/// One record outside a chunk or inside one: a channel names its key; a message is a sample (or
+/// counted as undecodable); the rest carry nothing we read back.
+fn take_record(r: mcap::records::Record<'_>, channels: &mut BTreeMap<u16, String>, out: &mut LogContents) {
+    use mcap::records::Record;
+    match r {
+        Record::Channel(c) => {
+            channels.insert(c.id, c.topic.clone());
+        }
+        Record::Message { header, data } => {
+            let key = channels.get(&header.channel_id).cloned().unwrap_or_default();
+            match decode::<SouSample>(&data) {
+                Ok(s) => out.samples.push((key, s)),
+                Err(_) => out.undecodable += 1,
+            }
+        }
+        _ => {}
+    }
 }
 
 /// Rewrites the rig CSVs of a session in time order from samples read back from the binary log.
