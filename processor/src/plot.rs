@@ -118,17 +118,7 @@ pub fn line_chart(title: &str, xlabel: &str, ylabel: &str, series: &[Series]) ->
             fmt_tick(t)
         );
     }
-    for t in ticks(y0, y1) {
-        let y = sy(t);
-        let _ = writeln!(
-            s,
-            r##"<line x1="{L}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##,
-            W - R,
-            L - 6.0,
-            y + 4.0,
-            fmt_tick(t)
-        );
-    }
+    y_grid(&mut s, ticks(y0, y1), sy);
     let _ = writeln!(
         s,
         r##"<rect x="{L}" y="{T}" width="{}" height="{}" fill="none" stroke="#444"/>"##,
@@ -167,6 +157,21 @@ pub fn line_chart(title: &str, xlabel: &str, ylabel: &str, series: &[Series]) ->
     s
 }
 
+/// Horizontal grid lines with their labels at the left axis, one per tick.
+fn y_grid(s: &mut String, ticks: Vec<f64>, sy: impl Fn(f64) -> f64) {
+    for t in ticks {
+        let y = sy(t);
+        let _ = writeln!(
+            s,
+            r##"<line x1="{L}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##,
+            W - R,
+            L - 6.0,
+            y + 4.0,
+            fmt_tick(t)
+        );
+    }
+}
+
 fn fmt_tick(v: f64) -> String {
     if v.abs() >= 1000.0 || v == v.round() {
         format!("{v:.0}")
@@ -191,17 +196,7 @@ pub fn bar_chart(title: &str, ylabel: &str, bars: &[(String, f64)]) -> String {
         W / 2.0,
         esc(title)
     );
-    for t in ticks(0.0, ymax) {
-        let y = sy(t);
-        let _ = writeln!(
-            s,
-            r##"<line x1="{L}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#ddd"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##,
-            W - R,
-            L - 6.0,
-            y + 4.0,
-            fmt_tick(t)
-        );
-    }
+    y_grid(&mut s, ticks(0.0, ymax), sy);
     for (i, (name, v)) in bars.iter().enumerate() {
         let x = L + bw * i as f64 + bw * 0.15;
         let v = if v.is_finite() { *v } else { 0.0 };

@@ -11,28 +11,25 @@ use mocap_body::rotation::{from_euler_zyx, to_sou_euler, EulerZyx};
 use mocap_body::{Body, Rot};
 use nalgebra::{UnitQuaternion, Vector3};
 
-/// A small deterministic random generator (SplitMix64), so fixtures are the same on every machine.
+/// A small deterministic random generator (the fusion crate's SplitMix64), so fixtures are the same
+/// on every machine. Its normals are Box–Muller without the spare value, as the fixtures were made.
 #[derive(Debug, Clone)]
-pub struct Rng(u64);
+pub struct Rng(mocap_fusion::synth::SplitMix64);
 
 impl Rng {
     pub fn new(seed: u64) -> Rng {
-        Rng(seed ^ 0x9e37_79b9_7f4a_7c15)
+        Rng(mocap_fusion::synth::SplitMix64::new(seed ^ 0x9e37_79b9_7f4a_7c15))
     }
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
     /// Uniform in [0, 1).
     pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+        self.0.uniform()
     }
     /// Uniform in [lo, hi).
     pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.uniform()
+        self.0.range(lo, hi)
     }
     /// Standard normal (Box–Muller).
     pub fn normal(&mut self) -> f64 {

@@ -524,15 +524,14 @@ mod tests {
     use super::*;
     use crate::quat::Quat;
 
-    /// Tiny deterministic generator for test vectors.
-    struct Lcg(u64);
+    /// Deterministic test vectors from the crate's generator.
+    struct Lcg(crate::synth::SplitMix64);
     impl Lcg {
+        fn new(seed: u64) -> Self {
+            Lcg(crate::synth::SplitMix64::new(seed))
+        }
         fn f(&mut self) -> f64 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+            self.0.range(-1.0, 1.0)
         }
         fn v(&mut self, s: f64) -> Vec3<f64> {
             [self.f() * s, self.f() * s, self.f() * s]
@@ -554,7 +553,7 @@ mod tests {
     #[test]
     fn xio_marg_is_the_report_gradient_with_half_the_field() {
         // Independent check of the transcription: x-io's s = Jᵀf of the report with b/2.
-        let mut r = Lcg(11);
+        let mut r = Lcg::new(11);
         for _ in 0..500 {
             let (q, g, a, m) = (r.q(), r.v(3.0), r.v(10.0), r.v(50.0));
             let beta = 0.3;
@@ -569,7 +568,7 @@ mod tests {
 
     #[test]
     fn xio_imu_is_the_report_imu_update() {
-        let mut r = Lcg(12);
+        let mut r = Lcg::new(12);
         for _ in 0..500 {
             let (q, g, a) = (r.q(), r.v(3.0), r.v(10.0));
             let x = xio_imu(q, g, a, 0.2, 0.01);
@@ -580,7 +579,7 @@ mod tests {
 
     #[test]
     fn f32_tracks_f64() {
-        let mut r = Lcg(13);
+        let mut r = Lcg::new(13);
         for mode in [Mode::Paper, Mode::Xio] {
             let mut a = Madgwick::<f64>::new(0.1, mode);
             let mut b = Madgwick::<f32>::new(0.1, mode);

@@ -138,6 +138,11 @@ impl SplitMix64 {
         (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
 
+    /// Uniform in [lo, hi).
+    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.uniform()
+    }
+
     /// Standard normal (Box–Muller; the second value of each pair is kept for the next call).
     pub fn normal(&mut self) -> f64 {
         if let Some(s) = self.spare.take() {

@@ -2,20 +2,6 @@
 
 use mocap_magcal::{c_header, fit, fit_file, Error, FitError, MagCal};
 
-struct Lcg(u64);
-impl Lcg {
-    fn u(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-    fn gauss(&mut self) -> f64 {
-        (-2.0 * self.u().ln()).sqrt() * (2.0 * std::f64::consts::PI * self.u()).cos()
-    }
-}
-
 /// The earth field (50 µT) seen by a sensor waved in a figure 8: the field direction in the
 /// sensor frame sweeps a Lissajous path over the whole sphere.
 fn figure8(n: usize) -> Vec<[f64; 3]> {
@@ -80,16 +66,16 @@ fn noise_free_distortion_is_removed() {
 
 #[test]
 fn realistic_noise_spread_within_one_percent() {
-    let mut r = Lcg(7);
+    let mut r = mocap_fusion::synth::SplitMix64::new(7);
     // AK8963: 0.15 µT/LSB, noise ~0.3 µT rms.
     let raw: Vec<[f64; 3]> = figure8(1200)
         .iter()
         .map(|m| {
             let d = distort(m);
             [
-                d[0] + 0.3 * r.gauss(),
-                d[1] + 0.3 * r.gauss(),
-                d[2] + 0.3 * r.gauss(),
+                d[0] + 0.3 * r.normal(),
+                d[1] + 0.3 * r.normal(),
+                d[2] + 0.3 * r.normal(),
             ]
         })
         .collect();

@@ -7,6 +7,7 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 
+use mocap_fusion::synth::SplitMix64;
 use mocap_fusion::{
     from_acc, from_acc_mag, ArduinoAngles, ImuSynth, Madgwick, Mode, Quat, Skip, SynthConfig,
     UpdateKind,
@@ -102,32 +103,18 @@ fn qdiff(a: Quat<f32>, b: Quat<f32>) -> f32 {
         .fold(0.0f32, |m, d| m.max(d.abs()))
 }
 
-struct Lcg(u64);
-impl Lcg {
-    fn u(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn r(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.u()
-    }
-}
-
 type Step = ([f32; 3], [f32; 3], Option<[f32; 3]>, f32);
 
 /// A moving sensor sampled by the synthetic MPU-9250 (noise, bias, drift), at the firmware's
 /// jittery loop period, with bad samples mixed in.
 fn trajectory(seed: u64, n: usize) -> Vec<Step> {
     let mut synth = ImuSynth::new(SynthConfig::mpu9250(), seed);
-    let mut r = Lcg(seed ^ 0x5eed);
+    let mut r = SplitMix64::new(seed ^ 0x5eed);
     let mut q = Quat::<f64>::from_euler_zyx(0.3, -0.2, 1.0);
     let mut t = 0.0f64;
     let mut out = Vec::new();
     for i in 0..n {
-        let dt = r.r(0.010, 0.017);
+        let dt = r.range(0.010, 0.017);
         t += dt;
         let w = [
             1.5 * (0.7 * t).sin(),
@@ -191,34 +178,13 @@ fn madgwick_matches_the_rust_core() {
         for (g, a, m, dt) in &traj {
             let k = rust.update(*g, *a, *m, *dt);
             expect.push((kind_code(k), rust.quaternion()));
-            match m {
-                Some(m) => writeln!(
-                    cmds,
-                    "M {} {} {} {} {} {} {} {} {} {}",
-                    h(g[0]),
-                    h(g[1]),
-                    h(g[2]),
-                    h(a[0]),
-                    h(a[1]),
-                    h(a[2]),
-                    h(m[0]),
-                    h(m[1]),
-                    h(m[2]),
-                    h(*dt)
-                ),
-                None => writeln!(
-                    cmds,
-                    "I {} {} {} {} {} {} {}",
-                    h(g[0]),
-                    h(g[1]),
-                    h(g[2]),
-                    h(a[0]),
-                    h(a[1]),
-                    h(a[2]),
-                    h(*dt)
-                ),
-            }
-            .unwrap();
+            // "M g a m dt" (MARG) or "I g a dt" (IMU), every value as its f32 bits in hex.
+            let (tag, mag) = match m {
+                Some(m) => ("M", &m[..]),
+                None => ("I", &[][..]),
+            };
+            let values: Vec<String> = g.iter().chain(a).chain(mag).chain([dt]).map(|v| h(*v)).collect();
+            writeln!(cmds, "{tag} {}", values.join(" ")).unwrap();
         }
         let ans = run(&bin, &cmds);
         let (ok, qa) = parse_q(&ans[1]);
@@ -247,12 +213,12 @@ fn madgwick_matches_the_rust_core() {
 #[test]
 fn initial_orientation_and_angles_match() {
     let Some(bin) = host_binary() else { return };
-    let mut r = Lcg(99);
+    let mut r = SplitMix64::new(99);
     let mut cmds = String::new();
     type Case = (Option<Quat<f32>>, Option<Quat<f32>>, Quat<f32>);
     let mut expect: Vec<Case> = Vec::new();
     for i in 0..400 {
-        let q = Quat::<f64>::from_euler_zyx(r.r(-3.1, 3.1), r.r(-1.55, 1.55), r.r(-3.1, 3.1));
+        let q = Quat::<f64>::from_euler_zyx(r.range(-3.1, 3.1), r.range(-1.55, 1.55), r.range(-3.1, 3.1));
         let acc = q.rotate_inverse([0.0, 0.0, 9.81]);
         let mag = q.rotate_inverse([22.0, 0.0, -41.0]);
         let mut a = [acc[0] as f32, acc[1] as f32, acc[2] as f32];
@@ -308,7 +274,7 @@ fn initial_orientation_and_angles_match() {
 #[test]
 fn lines_are_identical_to_mocap_wire() {
     let Some(bin) = host_binary() else { return };
-    let mut r = Lcg(2024);
+    let mut r = SplitMix64::new(2024);
     let mut cmds = String::new();
     let mut expect = Vec::new();
     // Edge values: exact ties (round half to even), negative zero, values that round to ±0, ends.
@@ -318,12 +284,12 @@ fn lines_are_identical_to_mocap_wire() {
     ];
     for i in 0..600 {
         let mut e = [
-            r.r(0.0, 360.0) as f32,
-            r.r(-90.0, 90.0) as f32,
-            r.r(-180.0, 180.0) as f32,
-            r.r(0.0, 360.0) as f32,
-            r.r(-90.0, 90.0) as f32,
-            r.r(-180.0, 180.0) as f32,
+            r.range(0.0, 360.0) as f32,
+            r.range(-90.0, 90.0) as f32,
+            r.range(-180.0, 180.0) as f32,
+            r.range(0.0, 360.0) as f32,
+            r.range(-90.0, 90.0) as f32,
+            r.range(-180.0, 180.0) as f32,
         ];
         if i < edges.len() {
             e[(i % 3) + 3] = edges[i].clamp(-90.0, 90.0);
@@ -347,10 +313,10 @@ fn lines_are_identical_to_mocap_wire() {
         let mut q = [[0f32; 4]; 2];
         for qk in q.iter_mut() {
             let v = Quat::<f64>::new(
-                r.r(-1.0, 1.0),
-                r.r(-1.0, 1.0),
-                r.r(-1.0, 1.0),
-                r.r(-1.0, 1.0),
+                r.range(-1.0, 1.0),
+                r.range(-1.0, 1.0),
+                r.range(-1.0, 1.0),
+                r.range(-1.0, 1.0),
             )
             .normalized()
             .unwrap();
@@ -361,13 +327,13 @@ fn lines_are_identical_to_mocap_wire() {
             q[1][3] = -smalls[7 - i];
         }
         let present = [i % 5 != 3, i % 7 != 4];
-        let seq = [0u32, u32::MAX, 41][i % 3].wrapping_add((r.u() * 1e9) as u32 * (i > 3) as u32);
+        let seq = [0u32, u32::MAX, 41][i % 3].wrapping_add((r.uniform() * 1e9) as u32 * (i > 3) as u32);
         let t = if i == 1 {
             u32::MAX
         } else {
-            (r.u() * 4.2e9) as u32
+            (r.uniform() * 4.2e9) as u32
         };
-        let mf = (r.u() * 16.0) as u8 & 0x0f;
+        let mf = (r.uniform() * 16.0) as u8 & 0x0f;
         let sou = ["N3", "N0", "X12345678901234Y"][i % 3];
         writeln!(
             cmds,
