@@ -324,24 +324,6 @@ fn fresh_dir(out: &Path, name: &str) -> anyhow::Result<(String, PathBuf)> {
     anyhow::bail!("{}: 10000 sessions named {name:?} already exist", out.display())
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn session_dirs_are_never_reused_and_errors_are_named() {
-        let d = tempfile::tempdir().unwrap();
-        assert_eq!(fresh_dir(d.path(), "walk").unwrap().0, "walk");
-        assert_eq!(fresh_dir(d.path(), "walk").unwrap().0, "walk-2");
-        assert_eq!(fresh_dir(d.path(), "walk").unwrap().0, "walk-3");
-        // A file where the output directory should be: a clear error, not a retry loop.
-        let file = d.path().join("not-a-dir");
-        std::fs::write(&file, "x").unwrap();
-        let e = fresh_dir(&file, "walk").unwrap_err().to_string();
-        assert!(e.contains("not-a-dir") && e.contains("cannot create"), "{e}");
-    }
-}
-
 async fn bridge_status(session: &zenoh::Session, rig: &str) -> Option<serde_json::Value> {
     let replies = session.get(keys::bridge_status(rig)).timeout(Duration::from_secs(2)).await.ok()?;
     let reply = replies.recv_async().await.ok()?;
@@ -752,5 +734,23 @@ pub async fn control(
             return Ok(out);
         }
         tokio::time::sleep(Duration::from_millis(250)).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn session_dirs_are_never_reused_and_errors_are_named() {
+        let d = tempfile::tempdir().unwrap();
+        assert_eq!(fresh_dir(d.path(), "walk").unwrap().0, "walk");
+        assert_eq!(fresh_dir(d.path(), "walk").unwrap().0, "walk-2");
+        assert_eq!(fresh_dir(d.path(), "walk").unwrap().0, "walk-3");
+        // A file where the output directory should be: a clear error, not a retry loop.
+        let file = d.path().join("not-a-dir");
+        std::fs::write(&file, "x").unwrap();
+        let e = fresh_dir(&file, "walk").unwrap_err().to_string();
+        assert!(e.contains("not-a-dir") && e.contains("cannot create"), "{e}");
     }
 }
