@@ -41,6 +41,39 @@ else
   on_parent_death=()
 fi
 
+# The script's own header comment (its lines 2.. up to the first non-comment line) is its --help.
+usage() { awk 'NR>1 && /^#/ { sub(/^# ?/, ""); print; next } NR>1 { exit }' "$0"; }
+
+# common_option ARGS... : the options live.sh and record.sh share (--rig --sim --port --seconds
+# --local --join -c/--config --logs); sets `consumed` to the number of arguments taken (0: not one).
+common_option() {
+  consumed=2
+  case "$1" in
+    --rig) rig="$2" ;;
+    --sim) sim="$2" ;;
+    --port) ports+=(--port "$2") ;;
+    --seconds) seconds="$2" ;;
+    --local) local_port=$(( 20000 + RANDOM % 12000 )); consumed=1 ;;
+    --join) join="$2" ;;
+    -c|--config) config="$2" ;;
+    --logs) logdir="$2" ;;
+    *) consumed=0 ;;
+  esac
+}
+
+# start_bridge ARGS... : `sim` simulated units (if set) or the --port globs (default /dev/sou/*),
+# then the bridge of `rig` with ARGS added, waited for until it answers its status query.
+start_bridge() {
+  if [ "$sim" != 0 ]; then
+    start sou-sim "$MOCAP_BIN/sou-sim" --count "$sim" --dir "$logdir/tty" --boot 0.2
+    ports=(--port "$logdir/tty/ttySOU*")
+  elif [ ${#ports[@]} -eq 0 ] && [ -d /dev/sou ]; then
+    ports=(--port '/dev/sou/*')
+  fi
+  start sou-bridge "$MOCAP_BIN/sou-bridge" --rig "$rig" "${ports[@]}" "$@" "${zargs[@]}"
+  wait_up sou-bridge 30 timeout 10 "$MOCAP_BIN/sou-watch" --rig "$rig" --status "${cargs[@]}"
+}
+
 # start NAME COMMAND... : runs COMMAND in the background, stdout → $logdir/NAME.out, stderr → $logdir/NAME.log.
 start() {
   local name="$1"; shift

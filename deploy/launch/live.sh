@@ -28,22 +28,15 @@ source "$(dirname "$0")/lib.sh"
 
 rig="$(hostname -s 2>/dev/null || hostname)"; sim=0; ports=(); smooth="one-euro:mincutoff=1,beta=0.05"
 tpose=3; watch=0; seconds=0; local_port=""; join=""; config=""; logdir=""
-usage() { awk 'NR>1 && /^#/ { sub(/^# ?/, ""); print; next } NR>1 { exit }' "$0"; }
 while [ $# -gt 0 ]; do
   case "$1" in
-    --rig) rig="$2"; shift 2 ;;
-    --sim) sim="$2"; shift 2 ;;
-    --port) ports+=(--port "$2"); shift 2 ;;
     --smooth) smooth="$2"; shift 2 ;;
     --tpose) tpose="$2"; shift 2 ;;
     --watch) watch=1; shift ;;
-    --seconds) seconds="$2"; shift 2 ;;
-    --local) local_port=$(( 20000 + RANDOM % 12000 )); shift ;;
-    --join) join="$2"; shift 2 ;;
-    -c|--config) config="$2"; shift 2 ;;
-    --logs) logdir="$2"; shift 2 ;;
     -h|--help) usage; exit 0 ;;
-    *) echo "live.sh: unknown argument $1" >&2; usage >&2; exit 2 ;;
+    *) common_option "$@"
+       [ "$consumed" -gt 0 ] || { echo "live.sh: unknown argument $1" >&2; usage >&2; exit 2; }
+       shift "$consumed" ;;
   esac
 done
 need_bin sou-bridge sou-watch mocap-process
@@ -52,15 +45,7 @@ logdir="${logdir:-$(mktemp -d /tmp/mocap-live.XXXXXX)}"; mkdir -p "$logdir"
 zenoh_setup "$config" "$local_port" "$join"
 echo "launch: logs in $logdir"
 
-if [ "$sim" != 0 ]; then
-  start sou-sim "$MOCAP_BIN/sou-sim" --count "$sim" --dir "$logdir/tty" --boot 0.2
-  ports=(--port "$logdir/tty/ttySOU*")
-elif [ ${#ports[@]} -eq 0 ] && [ -d /dev/sou ]; then
-  ports=(--port '/dev/sou/*')
-fi
-
-start sou-bridge "$MOCAP_BIN/sou-bridge" --rig "$rig" "${ports[@]}" "${zargs[@]}"
-wait_up sou-bridge 30 timeout 10 "$MOCAP_BIN/sou-watch" --rig "$rig" --status "${cargs[@]}"
+start_bridge
 
 smooth_out="mocap/$rig/smooth"
 start smooth "$MOCAP_BIN/mocap-process" stream --rig "$rig" --output "$smooth_out" --name smooth \

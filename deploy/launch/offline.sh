@@ -22,7 +22,6 @@ source "$(dirname "$0")/lib.sh"
 
 session=""; out=""; tpose="0.5:2.5"; smooth=""; rate=60; fps=60
 mapping="$repo/exporter/demo/demo_mapping.json"; render=""; logdir=""
-usage() { awk 'NR>1 && /^#/ { sub(/^# ?/, ""); print; next } NR>1 { exit }' "$0"; }
 while [ $# -gt 0 ]; do
   case "$1" in
     --out) out="$2"; shift 2 ;;

@@ -25,22 +25,15 @@ source "$(dirname "$0")/lib.sh"
 
 rig="$(hostname -s 2>/dev/null || hostname)"; sim=0; ports=(); out="sessions"; recorder=""; session=""
 seconds=0; local_port=""; join=""; config=""; logdir=""
-usage() { awk 'NR>1 && /^#/ { sub(/^# ?/, ""); print; next } NR>1 { exit }' "$0"; }
 while [ $# -gt 0 ]; do
   case "$1" in
-    --rig) rig="$2"; shift 2 ;;
-    --sim) sim="$2"; shift 2 ;;
-    --port) ports+=(--port "$2"); shift 2 ;;
     --out) out="$2"; shift 2 ;;
     --recorder) recorder="$2"; shift 2 ;;
     --session) session="$2"; shift 2 ;;
-    --seconds) seconds="$2"; shift 2 ;;
-    --local) local_port=$(( 20000 + RANDOM % 12000 )); shift ;;
-    --join) join="$2"; shift 2 ;;
-    -c|--config) config="$2"; shift 2 ;;
-    --logs) logdir="$2"; shift 2 ;;
     -h|--help) usage; exit 0 ;;
-    *) echo "record.sh: unknown argument $1" >&2; usage >&2; exit 2 ;;
+    *) common_option "$@"
+       [ "$consumed" -gt 0 ] || { echo "record.sh: unknown argument $1" >&2; usage >&2; exit 2; }
+       shift "$consumed" ;;
   esac
 done
 recorder="${recorder:-rec-$rig}"
@@ -51,15 +44,7 @@ out="$(cd "$out" && pwd)"
 zenoh_setup "$config" "$local_port" "$join"
 echo "launch: logs in $logdir"
 
-if [ "$sim" != 0 ]; then
-  start sou-sim "$MOCAP_BIN/sou-sim" --count "$sim" --dir "$logdir/tty" --boot 0.2
-  ports=(--port "$logdir/tty/ttySOU*")
-elif [ ${#ports[@]} -eq 0 ] && [ -d /dev/sou ]; then
-  ports=(--port '/dev/sou/*')
-fi
-
-start sou-bridge "$MOCAP_BIN/sou-bridge" --rig "$rig" "${ports[@]}" --log "$logdir/bridge-table4.log" "${zargs[@]}"
-wait_up sou-bridge 30 timeout 10 "$MOCAP_BIN/sou-watch" --rig "$rig" --status "${cargs[@]}"
+start_bridge --log "$logdir/bridge-table4.log"
 start mocap-record "$MOCAP_BIN/mocap-record" run --out "$out" --rig "$rig" --recorder "$recorder" "${cargs[@]}"
 ctl() { timeout 15 "$MOCAP_BIN/mocap-record" ctl "$@" --rig "$rig" --recorder "$recorder" "${cargs[@]}"; }
 wait_up mocap-record 30 ctl status
