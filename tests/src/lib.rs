@@ -174,6 +174,27 @@ pub async fn collect<T: mocap_wire::Payload + Send + 'static>(
     got
 }
 
+/// Liveliness events per SOU of `rig`, in arrival order: (SOU id, Put = appeared / Delete = gone,
+/// when).
+pub type AliveEvents = std::sync::Arc<std::sync::Mutex<Vec<(String, zenoh::sample::SampleKind, Instant)>>>;
+
+/// Subscribes to the liveliness tokens of `rig`'s SOUs (`keys::alive_all`) and records each event.
+pub async fn liveliness_events(session: &zenoh::Session, rig: &str) -> AliveEvents {
+    let alive: AliveEvents = Default::default();
+    let a = alive.clone();
+    session
+        .liveliness()
+        .declare_subscriber(mocap_wire::keys::alive_all(rig))
+        .callback(move |s| {
+            let sou = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
+            a.lock().unwrap_or_else(|p| p.into_inner()).push((sou, s.kind(), Instant::now()));
+        })
+        .background()
+        .await
+        .expect("liveliness subscriber");
+    alive
+}
+
 /// Queries `key` once and returns the first reply's payload as JSON (None if nobody answered).
 pub async fn query_json(session: &zenoh::Session, key: &str, payload: Option<&str>) -> Option<serde_json::Value> {
     let mut get = session.get(key).timeout(Duration::from_secs(2));

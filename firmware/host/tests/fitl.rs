@@ -21,14 +21,14 @@
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use mocap_fusion::{ArduinoAngles, Quat};
 use mocap_wire::line::parse_line;
-use mocap_wire::{decode, keys, Orientation, SouSample};
+use mocap_wire::{keys, Orientation, SouSample};
 use sou_firmware_tests::{have, make};
-use mocap_tests::{eventually, loopback_session, query_json};
+use mocap_tests::{collect, eventually, liveliness_events, loopback_session, query_json};
 use zenoh::sample::SampleKind;
 
 const POSE0: [f64; 3] = [20.0, -10.0, 30.0]; // roll, pitch, ZYX yaw (deg)
@@ -304,36 +304,8 @@ async fn through_the_bridge(line: &str) {
     let (session, loc) = loopback_session().await;
     let rig = format!("fitl{line}");
     let rig = rig.as_str();
-    let got: Arc<Mutex<Vec<SouSample>>> = Default::default();
-    let g = got.clone();
-    session
-        .declare_subscriber(keys::sou_all(rig))
-        .callback(move |s| {
-            if let Ok(x) = decode::<SouSample>(&s.payload().to_bytes()) {
-                g.lock().unwrap().push(x)
-            }
-        })
-        .background()
-        .await
-        .unwrap();
-    let alive: Arc<Mutex<Vec<(String, SampleKind, Instant)>>> = Default::default();
-    let a = alive.clone();
-    session
-        .liveliness()
-        .declare_subscriber(keys::alive_all(rig))
-        .callback(move |s| {
-            let sou = s
-                .key_expr()
-                .as_str()
-                .rsplit('/')
-                .next()
-                .unwrap_or("")
-                .to_string();
-            a.lock().unwrap().push((sou, s.kind(), Instant::now()));
-        })
-        .background()
-        .await
-        .unwrap();
+    let got = collect::<SouSample>(&session, &keys::sou_all(rig)).await;
+    let alive = liveliness_events(&session, rig).await;
 
     let link = d.join(format!("ttySOU{line}"));
     let mut sim = Sim::start(&harness, &elf, &link, &[], d);

@@ -4,9 +4,9 @@
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use mocap_tests::{eventually, loopback_session, query_json, test_pty, Proc};
+use mocap_tests::{eventually, liveliness_events, loopback_session, query_json, test_pty, Proc};
 use mocap_wire::line::{format_v1, format_v2};
 use mocap_wire::{decode, keys, Orientation, SouSample};
 use zenoh::sample::SampleKind;
@@ -51,19 +51,7 @@ async fn six_sous_reach_a_subscriber_and_survive_an_unplug() {
     let (session, loc) = loopback_session().await;
     let rig = "e2e1";
     let (got, bad) = collect(&session, rig).await;
-    // Liveliness events per SOU.
-    let alive: Arc<Mutex<Vec<(String, SampleKind, Instant)>>> = Default::default();
-    let a = alive.clone();
-    session
-        .liveliness()
-        .declare_subscriber(keys::alive_all(rig))
-        .callback(move |s| {
-            let sou = s.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
-            a.lock().unwrap().push((sou, s.kind(), Instant::now()));
-        })
-        .background()
-        .await
-        .unwrap();
+    let alive = liveliness_events(&session, rig).await;
 
     let glob = format!("{}/ttySOU*", d.display());
     let log = d.join("bridge.log");
