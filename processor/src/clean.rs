@@ -242,7 +242,7 @@ fn decimal_field(b: &[u8], pos: &mut usize) -> Option<f64> {
     decimal_scalar(b, pos)
 }
 
-const POW10: [f64; 17] = [1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15, 1e16];
+const POW10: [f64; 7] = [1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6];
 
 /// The value of up to 8 ASCII digits in the high bytes of `w` (little-endian, so the first digit
 /// read is the most significant), the low bytes being ASCII `0`: three multiply-shift steps combine
@@ -254,7 +254,8 @@ fn eight_digits(w: u64) -> u64 {
     (w & 0x0000_ffff_0000_ffff).wrapping_mul(42_949_672_960_001) >> 32
 }
 
-/// The common short field (`d…d,` or `d…d.d…d,` with its comma within 8 bytes after an optional `-`)
+/// The common short field (`d…d,` or `d…d.d…d,` with its comma — or the end of the line — within 8
+/// bytes after an optional `-`)
 /// read 8 bytes at once: the digits are found with one mask, with no branch per byte. `None` for
 /// anything else, which [`decimal_scalar`] (the reference) then decides. The value is computed as
 /// the scalar path does, so the two agree bit for bit.
@@ -262,7 +263,17 @@ fn eight_digits(w: u64) -> u64 {
 fn decimal_swar(b: &[u8], pos: usize) -> Option<(f64, usize)> {
     let neg = b.get(pos) == Some(&b'-');
     let start = pos + neg as usize;
-    let w = u64::from_le_bytes(b.get(start..start + 8)?.try_into().ok()?);
+    let w = match b.get(start..start + 8) {
+        Some(x) => u64::from_le_bytes(x.try_into().ok()?),
+        // The line's last field: the end of the line reads as a comma.
+        None => {
+            let rest = b.get(start..)?;
+            let mut x = [b','; 8];
+            x[..rest.len()].copy_from_slice(rest);
+            u64::from_le_bytes(x)
+        }
+    };
+    let byte = |k: usize| (w >> (8 * k)) as u8;
     // Digit values 0–9 per byte; every other byte becomes > 9 and gets its high bit set below (a
     // carry out of a byte ≥ 0x8a only reaches later bytes, never the first flagged one).
     let d = w ^ 0x3030_3030_3030_3030;
@@ -273,13 +284,13 @@ fn decimal_swar(b: &[u8], pos: usize) -> Option<(f64, usize)> {
     }
     // The integer digits, bytes [0, first), moved to the high end.
     let int = eight_digits(w << (8 * (8 - first)));
-    match b[start + first] {
+    match byte(first) {
         b',' => Some((with_sign(int as f64, neg), start + first + 1)),
         b'.' if first <= 5 => {
             // The flags after the dot's: the lowest set bit cleared (no dependency on `first`).
             let rest = non_digit & non_digit.wrapping_sub(1);
             let second = (rest.trailing_zeros() / 8) as usize;
-            if second >= 8 || second == first + 1 || b[start + second] != b',' {
+            if second >= 8 || second == first + 1 || byte(second) != b',' {
                 return None;
             }
             // The fraction digits, bytes [first + 1, second), moved to the high end alone.
@@ -300,41 +311,14 @@ fn with_sign(v: f64, neg: bool) -> f64 {
 
 const POW10_U: [u64; 8] = [1, 10, 100, 1000, 10_000, 100_000, 1_000_000, 10_000_000];
 
-/// [`decimal_field`] one byte at a time: the reference.
-#[inline]
+/// [`decimal_field`] for the other fields: the bytes up to the next `,` (or the end) through the
+/// wire crate's [`parse_decimal`], the reference.
 fn decimal_scalar(b: &[u8], pos: &mut usize) -> Option<f64> {
-    let start = *pos;
-    let mut i = start;
-    let neg = b.get(i) == Some(&b'-');
-    i += neg as usize;
-    let mut m: u64 = 0;
-    let mut int_digits = 0usize;
-    let mut frac_digits = 0usize;
-    let mut dot = false;
-    while let Some(&c) = b.get(i) {
-        match c {
-            b'0'..=b'9' => {
-                m = m.wrapping_mul(10).wrapping_add((c - b'0') as u64);
-                if dot {
-                    frac_digits += 1;
-                } else {
-                    int_digits += 1;
-                }
-            }
-            b'.' if !dot => dot = true,
-            b',' => break,
-            _ => return None,
-        }
-        i += 1;
-    }
-    // The length rule first: it also bounds the digit count, so `m` above cannot have wrapped
-    // on an accepted field.
-    if i - start > 16 || int_digits == 0 || (dot && frac_digits == 0) {
-        return None;
-    }
-    *pos = i + 1;
-    let v = m as f64 / POW10[frac_digits];
-    Some(if neg { -v } else { v })
+    let field = b.get(*pos..)?;
+    let end = memchr::memchr(b',', field).unwrap_or(field.len());
+    let v = parse_decimal(std::str::from_utf8(&field[..end]).ok()?).ok()?;
+    *pos += end + 1;
+    Some(v)
 }
 
 /// The fast path for a whole valid line `t_ms,SOU,y1,p1,r1,y2,p2,r2`: one pass over the bytes, no
@@ -730,14 +714,17 @@ mod tests {
     }
 
     #[test]
-    fn the_word_at_a_time_number_path_agrees_with_the_byte_path() {
+    fn the_word_at_a_time_number_path_agrees_with_parse_decimal() {
         let mut rng = crate::synth::Rng::new(8);
         let alphabet = b"0123456789012345678901234567890123456789..--,,x";
         let mut taken = 0;
         for _ in 0..400_000 {
             let len = (rng.next_u64() % 14) as usize;
             let mut f: Vec<u8> = (0..len).map(|_| alphabet[(rng.next_u64() as usize) % alphabet.len()]).collect();
-            f.extend_from_slice(b",12345678,");
+            // Half of them end the line (the word path then reads the end as a comma).
+            if rng.next_u64() % 2 == 0 {
+                f.extend_from_slice(b",12345678,");
+            }
             let mut p = 0;
             let scalar = decimal_scalar(&f, &mut p).map(|v| (v.to_bits(), p));
             if let Some((v, next)) = decimal_swar(&f, 0) {
@@ -753,6 +740,9 @@ mod tests {
         }
         assert_eq!(decimal_swar(b"-12.75,000", 0), Some((-12.75, 7)));
         assert_eq!(decimal_swar(b"12349,0000", 0), Some((12349.0, 6)));
+        assert_eq!(decimal_swar(b"9.05", 0), Some((9.05, 5)));
+        assert_eq!(decimal_swar(b"-7", 0), Some((-7.0, 3)));
+        assert_eq!(decimal_swar(b"1.", 0), None);
         assert!(taken > 20_000, "the fuzz should reach the word path often ({taken})");
     }
 
