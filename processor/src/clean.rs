@@ -722,7 +722,7 @@ mod tests {
             let len = (rng.next_u64() % 14) as usize;
             let mut f: Vec<u8> = (0..len).map(|_| alphabet[(rng.next_u64() as usize) % alphabet.len()]).collect();
             // Half of them end the line (the word path then reads the end as a comma).
-            if rng.next_u64() % 2 == 0 {
+            if rng.next_u64().is_multiple_of(2) {
                 f.extend_from_slice(b",12345678,");
             }
             let mut p = 0;
