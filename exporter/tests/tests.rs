@@ -127,6 +127,11 @@ fn cli(args: &[&dyn AsRef<std::ffi::OsStr>]) -> Output {
     run(&mut c)
 }
 
+/// `mocap-export blender CSV --mapping MAP -o SCRIPT --render PNG --render-frame 60`.
+fn blender_script_with_render(csv: &Path, map: &Path, script: &Path, png: &Path) -> Output {
+    cli(&[&"blender", &csv, &"--mapping", &map, &"-o", &script, &"--render", &png, &"--render-frame", &"60"])
+}
+
 fn ok(o: &Output) {
     assert!(o.status.success(), "exit {:?}", o.status);
 }
@@ -484,18 +489,7 @@ fn workbench_render_writes_a_png() {
     let png = d.join("pose.png");
     let script = d.join("anim.py");
     let map = crate_dir().join("demo/demo_mapping.json");
-    ok(&cli(&[
-        &"blender",
-        &f.csv,
-        &"--mapping",
-        &map,
-        &"-o",
-        &script,
-        &"--render",
-        &png,
-        &"--render-frame",
-        &"60",
-    ]));
+    ok(&blender_script_with_render(&f.csv, &map, &script, &png));
     ok(&python(py, &script, &[&rig]));
     let b = std::fs::read(&png).expect("png written");
     assert!(
@@ -621,18 +615,7 @@ fn blender_binary_script_render_and_addon() {
         let map = crate_dir().join("demo").join(m);
         let script = d.join("anim.py");
         let png = d.join("pose.png");
-        ok(&cli(&[
-            &"blender",
-            &f.csv,
-            &"--mapping",
-            &map,
-            &"-o",
-            &script,
-            &"--render",
-            &png,
-            &"--render-frame",
-            &"60",
-        ]));
+        ok(&blender_script_with_render(&f.csv, &map, &script, &png));
         let keyed = d.join("keyed.blend");
         ok(&blender_bin(Some(&rig), &script, &[&"--save", &keyed]));
         assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
