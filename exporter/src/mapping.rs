@@ -181,6 +181,22 @@ struct Located(String, Entry);
 type Header = (bool, Option<String>, [[f64; 3]; 3]);
 type At<'a> = dyn Fn(&str, String) -> MappingError + 'a;
 
+/// Every key of the object at `path` is one of `allowed`.
+fn only_keys(e: &serde_json::Map<String, Value>, path: &str, allowed: &[&str], at: &At) -> Result<(), MappingError> {
+    match e.keys().find(|k| !allowed.contains(&k.as_str())) {
+        Some(k) => Err(at(&format!("{path}.{k}"), format!("unknown key (expected {})", allowed.join(", ")))),
+        None => Ok(()),
+    }
+}
+
+/// The non-empty string at `path.key`.
+fn required_str<'v>(e: &'v serde_json::Map<String, Value>, path: &str, key: &str, at: &At) -> Result<&'v str, MappingError> {
+    e.get(key)
+        .and_then(Value::as_str)
+        .filter(|s| !s.is_empty())
+        .ok_or_else(|| at(&format!("{path}.{key}"), "missing or not a non-empty string".into()))
+}
+
 fn parse_native(
     obj: &serde_json::Map<String, Value>,
     body: &Body,
@@ -249,24 +265,8 @@ fn parse_native(
                 "must be an object {bone, rotation_mode, axes}".into(),
             )
         })?;
-        for k in e.keys() {
-            if !["bone", "rotation_mode", "axes"].contains(&k.as_str()) {
-                return Err(at(
-                    &format!("{path}.{k}"),
-                    "unknown key (expected bone, rotation_mode, axes)".into(),
-                ));
-            }
-        }
-        let bone = e
-            .get("bone")
-            .and_then(Value::as_str)
-            .filter(|s| !s.is_empty());
-        let bone = bone.ok_or_else(|| {
-            at(
-                &format!("{path}.bone"),
-                "missing or not a non-empty string".into(),
-            )
-        })?;
+        only_keys(e, &path, &["bone", "rotation_mode", "axes"], at)?;
+        let bone = required_str(e, &path, "bone", at)?;
         let mode = match e.get("rotation_mode") {
             None => "QUATERNION".to_string(),
             Some(Value::String(s)) if ROTATION_MODES.contains(&s.as_str()) => s.clone(),
@@ -337,24 +337,8 @@ fn parse_thesis(
             let e = e
                 .as_object()
                 .ok_or_else(|| at(&path, "must be an object {target, X, Y, Z}".into()))?;
-            for k in e.keys() {
-                if !["target", "X", "Y", "Z"].contains(&k.as_str()) {
-                    return Err(at(
-                        &format!("{path}.{k}"),
-                        "unknown key (expected target, X, Y, Z)".into(),
-                    ));
-                }
-            }
-            let bone = e
-                .get("target")
-                .and_then(Value::as_str)
-                .filter(|s| !s.is_empty());
-            let bone = bone.ok_or_else(|| {
-                at(
-                    &format!("{path}.target"),
-                    "missing or not a non-empty string".into(),
-                )
-            })?;
+            only_keys(e, &path, &["target", "X", "Y", "Z"], at)?;
+            let bone = required_str(e, &path, "target", at)?;
             let mut ch = Vec::new();
             for axis in ["X", "Y", "Z"] {
                 let p = format!("{path}.{axis}");
