@@ -169,10 +169,13 @@ async fn read_port(
     // A raw-mode (v3) unit on this port: its clock, fusion and counters, and the calibration
     // version it was last given.
     let mut raw: Option<(crate::raw::RawUnit, u64)> = None;
+    // One wait for the shutdown, not one per frame (each would register with the token).
+    let cancelled = shutdown.cancelled();
+    tokio::pin!(cancelled);
     loop {
         tokio::select! {
             biased;
-            _ = shutdown.cancelled() => return None,
+            _ = &mut cancelled => return None,
             Some(cmd) = cmds.recv() => match cmd {
                 PortCmd::Reset(reply) => {
                     let r = pulse_dtr(framed.get_mut()).await.map_err(|e| format!("{name}: cannot toggle DTR: {e}"));

@@ -14,6 +14,14 @@
 //! Putting from the port task itself, not through a publisher thread, saves a thread wake-up per
 //! sample (measured: the handoff was a quarter of the bridge's CPU at 12 sensors × 200 Hz).
 //!
+//! Tried and rejected: running the port tasks on Zenoh's own TX runtime, so that a put wakes
+//! Zenoh's writer on the same thread (19 % less bridge CPU at 12 sensors × 200 Hz, one TCP send and
+//! one thread wake-up per frame). It deadlocks: zenoh-ext's cache answers a query while holding
+//! its lock and waits for room in the link's queue, while a put from the TX thread waits for that
+//! lock, so the queue is never emptied; the recorder's recovery query then times out
+//! (`secure::roles_hold_for_every_identity` caught it). Whatever a port task calls must never wait
+//! on the thread that drains Zenoh's queue.
+//!
 //! Publishers live as long as the bridge: a unit unplugged and plugged back, on any port, goes on
 //! with the same publisher and cache.
 

@@ -74,19 +74,50 @@ pub fn from_orientation(o: &mocap_wire::Orientation) -> Option<Rot> {
 /// (a v1 reading as it was printed; `nan,nan,nan` for a missing sensor, which strict readers drop).
 pub fn table4_row(t_us: u64, sou: &str, nodes: &[Option<mocap_wire::Orientation>; 2]) -> String {
     use std::fmt::Write;
-    let mut row = format!("{},{}", t_us / 1000, sou);
+    let mut row = String::with_capacity(80);
+    let _ = write!(row, "{},{}", t_us / 1000, sou);
     for n in nodes {
         let e = match n {
             Some(mocap_wire::Orientation::SouEuler { yaw, pitch, roll }) => Some(EulerZyx { yaw: *yaw, pitch: *pitch, roll: *roll }),
             Some(o) => from_orientation(o).map(|q| to_sou_euler(&q)),
             None => None,
         };
-        let _ = match e {
-            Some(e) => write!(row, ",{:.2},{:.2},{:.2}", e.yaw, e.pitch, e.roll),
-            None => write!(row, ",nan,nan,nan"),
-        };
+        match e {
+            Some(e) => {
+                for v in [e.yaw, e.pitch, e.roll] {
+                    row.push(',');
+                    push_2_decimals(&mut row, v);
+                }
+            }
+            None => row.push_str(",nan,nan,nan"),
+        }
     }
     row
+}
+
+/// Appends `x` exactly as `format!("{x:.2}")` writes it (the bridge's log writes 7,200 of these a
+/// second at 12 sensors × 200 Hz; Rust's exact formatter was 4 % of the bridge's CPU).
+///
+/// `x × 100` rounded to an integer is that formatter's result unless the product lies within
+/// 1e-6 of a rounding boundary (the product's own error is < 1e-8 for |x| < 1e6): there, and for
+/// large or non-finite values, it defers to the formatter. Negative values that round to zero
+/// keep their sign (`-0.00`), as the formatter does.
+pub fn push_2_decimals(out: &mut String, x: f64) {
+    use std::fmt::Write;
+    let y = x.abs() * 100.0;
+    let r = y.round();
+    if !(y < 1e8) || ((y - y.floor()) - 0.5).abs() < 1e-6 {
+        let _ = write!(out, "{x:.2}");
+        return;
+    }
+    let r = r as u64;
+    if x.is_sign_negative() {
+        out.push('-');
+    }
+    let _ = write!(out, "{}.", r / 100);
+    let c = (r % 100) as u8;
+    out.push((b'0' + c / 10) as char);
+    out.push((b'0' + c % 10) as char);
 }
 
 /// Rotation from a w-first quaternion, normalised; `None` if it is not finite or is (near) zero.
@@ -125,6 +156,34 @@ pub fn angle_between_deg(a: &Rot, b: &Rot) -> f64 {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    fn two_decimals(x: f64) -> String {
+        let mut s = String::new();
+        push_2_decimals(&mut s, x);
+        s
+    }
+
+    #[test]
+    fn two_decimals_match_the_formatter_at_the_edges() {
+        let mut edges = vec![0.0, -0.0, 0.001, -0.001, 0.004999, -0.005, 0.005, 0.125, 0.375, -0.625, 1.005, 2.675, 179.995, -179.995, 359.999, 999_999.994, 999_999.996, 1e6, 1e7, 1e300, -1e300, f64::MIN_POSITIVE, -f64::MIN_POSITIVE, f64::NAN, -f64::NAN, f64::INFINITY, f64::NEG_INFINITY, f64::MAX, f64::MIN];
+        // Every exact tie and its neighbours on a grid of representable halves.
+        for k in -4000..4000 {
+            let x = k as f64 / 8.0 + 0.005;
+            edges.extend([x, x.next_up(), x.next_down(), k as f64 / 200.0]);
+        }
+        for x in edges {
+            assert_eq!(two_decimals(x), format!("{x:.2}"), "{x:e}");
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn two_decimals_match_the_formatter(x in -1e7f64..1e7, y in -720.0f64..720.0, bits in any::<u64>(), k in -100_000i64..100_000) {
+            for v in [x, y, f64::from_bits(bits), k as f64 / 1000.0, k as f64 / 100.0 + 0.005] {
+                prop_assert_eq!(two_decimals(v), format!("{v:.2}"), "{:e}", v);
+            }
+        }
+    }
 
     #[test]
     fn yaw_is_a_turn_about_up() {

@@ -63,7 +63,33 @@ impl DecodeError {
 /// Encodes a payload.
 pub fn encode<T: Payload>(value: &T) -> Vec<u8> {
     // Serialising our own plain structs into a Vec cannot fail.
-    postcard::to_allocvec(value).unwrap_or_default()
+    postcard::serialize_with_flavor(value, Presized(Vec::with_capacity(ENCODE_CAPACITY))).unwrap_or_default()
+}
+
+/// Bytes reserved up front for an encoded payload: every sample and raw frame fits (a v3 fused
+/// sample is about 100 bytes), so encoding allocates once instead of growing its buffer 8 → 128
+/// (measured: the growth was a quarter of the bridge's encoding time).
+const ENCODE_CAPACITY: usize = 128;
+
+/// postcard's `AllocVec` flavor, starting from a buffer with room.
+struct Presized(Vec<u8>);
+
+impl postcard::ser_flavors::Flavor for Presized {
+    type Output = Vec<u8>;
+
+    fn try_extend(&mut self, data: &[u8]) -> postcard::Result<()> {
+        self.0.extend_from_slice(data);
+        Ok(())
+    }
+
+    fn try_push(&mut self, data: u8) -> postcard::Result<()> {
+        self.0.push(data);
+        Ok(())
+    }
+
+    fn finalize(self) -> postcard::Result<Vec<u8>> {
+        Ok(self.0)
+    }
 }
 
 /// Decodes a payload strictly.

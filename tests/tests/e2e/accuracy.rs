@@ -163,6 +163,7 @@ async fn regression_issue12_broad_as_v3_frames_through_the_bridge_equals_fuse_vq
         println!("SKIPPED BROAD through the bridge: data not found (set BROAD_DIR or provide ../shared/data/broad)");
         return;
     };
+    let _one_at_a_time = crate::full_rate().await;
     let tmp = tempfile::tempdir().unwrap();
     let d = tmp.path();
     let names = trials(&broad);
@@ -425,6 +426,7 @@ async fn chain(format: &str, seconds: u32, d: &Path, session: &zenoh::Session, l
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn regression_issue12_joint_angles_from_v3_units_and_from_v1_madgwick_units() {
+    let _one_at_a_time = crate::full_rate().await;
     let tmp = tempfile::tempdir().unwrap();
     let d = tmp.path();
     let (session, loc) = loopback_session().await;

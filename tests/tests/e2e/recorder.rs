@@ -327,6 +327,7 @@ async fn lossy_link_with_blackout_loses_nothing() {
         println!("SKIPPED lossy_link_with_blackout_loses_nothing: {why}");
         return;
     }
+    let _one_at_a_time = crate::full_rate().await;
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let net = NetPair::new("rec");
@@ -369,6 +370,7 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
         println!("SKIPPED a_stalled_link_never_slows_the_bridge_reading_raw_units: {why}");
         return;
     }
+    let _one_at_a_time = crate::full_rate().await;
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let net = NetPair::new("stall");
