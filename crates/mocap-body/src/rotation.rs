@@ -106,7 +106,7 @@ pub fn push_2_decimals(out: &mut String, x: f64) {
     use std::fmt::Write;
     let y = x.abs() * 100.0;
     let r = y.round();
-    if !(y < 1e8) || ((y - y.floor()) - 0.5).abs() < 1e-6 {
+    if !y.is_finite() || y >= 1e8 || ((y - y.floor()) - 0.5).abs() < 1e-6 {
         let _ = write!(out, "{x:.2}");
         return;
     }
