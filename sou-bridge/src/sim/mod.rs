@@ -150,7 +150,12 @@ pub struct UnitReport {
     pub sou: String,
     pub link: PathBuf,
     pub lines: u64,
+    /// Lines or frames not written: the port's buffer was full (nobody reading fast enough), or,
+    /// counted in `late` too, the simulator itself ran too late to send them.
     pub dropped: u64,
+    /// v3: frames dropped because the simulator ran over 250 ms late for them (a starved machine),
+    /// as an overrun unit would.
+    pub late: u64,
     pub garbage_bursts: u64,
     pub torn: u64,
     pub unplugs: u64,
@@ -588,6 +593,7 @@ fn unit_v3(
         let f = u.next_frame(motion);
         if now > due + V3_LATE_DROP {
             rep.dropped += 1;
+            rep.late += 1;
             continue;
         }
         let wire = f.frame.to_wire();

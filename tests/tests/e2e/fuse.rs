@@ -187,9 +187,10 @@ async fn regression_issue12_raw_session_refused_and_magnetometer_calibration_pro
         let line = format!("{sou}: fuse --filter vqf vs the bridge's live VQF over {n} node samples: worst {worst:.4}°, mean {:.5}°\n", sum / n.max(1) as f64);
         report.push_str(&line);
         // The only difference is the clock rate (the bridge's live estimate against the offline fit),
-        // which depends on the arrival jitter: worst 0.008° on a quiet machine, 0.021° under CI's load.
+        // which depends on the arrival jitter: worst 0.008° on a quiet machine, 0.021° under CI's load,
+        // worst 0.037° / mean 0.027° in a CI rehearsal on a host running at about half its speed.
         // A real difference (an axis, the calibration, the call order) is degrees.
-        assert!(n > 12_000 && worst < 0.05 && sum / (n as f64) < 0.02, "{line}");
+        assert!(n > 12_000 && worst < 0.1 && sum / (n as f64) < 0.05, "{line}");
     }
 
     // 2. The offline filter is at least as close to the truth (N3: no magnetic distortion).

@@ -269,7 +269,7 @@ struct OverLink {
     rec_ep: String,
     bridge: Proc,
     rec: Proc,
-    _sim: Proc,
+    sim: Proc,
 }
 
 impl OverLink {
@@ -280,7 +280,7 @@ impl OverLink {
         let bridge_ep = format!("tcp/{}:7447", net.ip_a);
         let mut sim_args = vec!["--dir", d.to_str().unwrap()];
         sim_args.extend_from_slice(sim);
-        let _sim = Proc::start_in(Some(&net.a), "sou-sim", &sim_args, d);
+        let sim = Proc::start_in(Some(&net.a), "sou-sim", &sim_args, d);
         let glob = format!("{}/ttySOU*{port}", d.display());
         let bridge = Proc::start_in(
             Some(&net.a),
@@ -304,7 +304,7 @@ impl OverLink {
             session.join("session.json").exists()
         });
         assert!(started, "session did not start: {}", rec.stderr_text());
-        OverLink { rig, log, session, bridge_ep, rec_ep, bridge, rec, _sim }
+        OverLink { rig, log, session, bridge_ep, rec_ep, bridge, rec, sim }
     }
 
     /// `mocap-record ctl stop` from the recorder's side; its reply.
@@ -396,9 +396,6 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
     let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("status JSON: {e}: {text}"));
     let sous = st["sous"].as_array().unwrap();
     assert_eq!(sous.len(), 6, "{st}");
-    for u in sous {
-        assert_eq!(u["device_seq_gaps"], 0, "frames lost between the unit and the bridge: {u}");
-    }
     assert_eq!(st["publish_overflow"], 0, "{st}");
     link.stop(&net, d, Duration::from_secs(120));
     let meta = session_json(&s);
@@ -413,7 +410,28 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
         streams.iter().map(|x| x["recovered"].as_u64().unwrap()).sum::<u64>());
     let (ok, v) = verify(&s, d);
     assert!(ok, "verify:\n{v}");
-    let OverLink { bridge, rec, .. } = link;
+    // No frame was lost between unit and bridge. The one exception is not the bridge's: when this
+    // machine starves the simulator, it drops the frames it is over 250 ms late for (as an overrun
+    // unit would) and counts them in its report as `late`. A frame dropped because the port's
+    // buffer was full (the bridge not reading) is the bridge's loss, and fails.
+    let OverLink { bridge, rec, sim, .. } = link;
+    let (_, report) = sim.interrupt(Duration::from_secs(15));
+    let reports: Vec<serde_json::Value> =
+        serde_json::from_str(report.trim()).unwrap_or_else(|e| panic!("sou-sim's report: {e}: {report}"));
+    for u in sous {
+        let sou = u["sou"].as_str().unwrap();
+        let r = reports.iter().find(|r| r["sou"] == sou).unwrap_or_else(|| panic!("no sou-sim report for {sou}: {report}"));
+        // Each gap the bridge saw in the unit's counter holds at least one frame the unit dropped.
+        let gaps = u["device_seq_gaps"].as_u64().unwrap();
+        let (dropped, late) = (r["dropped"].as_u64().unwrap(), r["late"].as_u64().unwrap());
+        assert!(
+            dropped == late && gaps <= late,
+            "{sou}: the bridge saw {gaps} gaps in the unit's frames; the simulator dropped {dropped}, {late} of them late: frames lost between the unit and the bridge: {u}"
+        );
+        if late > 0 {
+            println!("{sou}: the simulator, starved, dropped {late} frames late; the bridge saw {gaps} gaps");
+        }
+    }
     let (ok, _) = bridge.interrupt(Duration::from_secs(15));
     assert!(ok, "bridge did not stop cleanly");
     drop(rec);
