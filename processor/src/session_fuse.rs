@@ -19,8 +19,8 @@
 //! `--filter vqf` is the bridge's online VQF run the bridge's way (nominal 5 ms / 10 ms periods at
 //! start, then tracked; the calibration's gyro bias as the start value). On a session that holds a
 //! unit's stream from its first frame it equals what the bridge published within a few hundredths
-//! of a degree (the e2e test measured a worst 0.008° on a quiet machine, 0.021° under load; it
-//! allows 0.05°), the only difference being the clock rate: the bridge integrates with
+//! of a degree (the e2e test measured a worst 0.008° on a quiet machine, 0.021–0.037° under load;
+//! it allows 0.1°), the only difference being the clock rate: the bridge integrates with
 //! its live estimate, the re-fuse with the fit over the whole segment. The bridge's estimate is 1
 //! until its first fit (about 1 s), so a unit moving from power-on with a clock 1 % off differs by
 //! up to ~0.3° for tens of seconds (the bridge's error). A recording started mid-stream starts the
