@@ -101,6 +101,7 @@ fn process(args: &[&str], d: &Path) -> (bool, String) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn regression_issue12_raw_session_refused_and_magnetometer_calibration_procedure() {
+    let _one_at_a_time = crate::full_rate().await;
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let (session, loc) = loopback_session().await;

@@ -15,10 +15,11 @@ mod studio;
 
 /// The tests that stream units at full rate in real time and judge their timing (the BROAD trials
 /// fed through the bridge at 285.7 Hz, raw-mode units at 200 Hz over a stalled or lossy link, the
-/// v3 joint-angle chain) take this lock and run one at a time; every other test still runs beside
-/// them. Two of them at once on a 2-core machine starve each other (measured: the BROAD feeder
-/// 623 ms late, so the bridge's clock tracking drifted to 0.054° from `fuse`, and a recorder's stop
-/// after the stall took over 60 s); each passes alone.
+/// v3 joint-angle chain, the live-vs-offline fusion of a recorded raw session) take this lock and
+/// run one at a time; every other test still runs beside them. Two of them at once on a 2-core
+/// machine starve each other (measured: the BROAD feeder 623 ms late, so the bridge's clock
+/// tracking drifted to 0.054° from `fuse`; a recorder's stop after the stall over 60 s; a debug
+/// bridge not reading one port for 0.3 s, so its unit overran); each passes alone.
 pub async fn full_rate() -> tokio::sync::MutexGuard<'static, ()> {
     static LOCK: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
     LOCK.lock().await

@@ -410,10 +410,11 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
         streams.iter().map(|x| x["recovered"].as_u64().unwrap()).sum::<u64>());
     let (ok, v) = verify(&s, d);
     assert!(ok, "verify:\n{v}");
-    // No frame was lost between unit and bridge. The one exception is not the bridge's: when this
-    // machine starves the simulator, it drops the frames it is over 250 ms late for (as an overrun
-    // unit would) and counts them in its report as `late`. A frame dropped because the port's
-    // buffer was full (the bridge not reading) is the bridge's loss, and fails.
+    // No frame was lost between unit and bridge: every gap the bridge saw in a unit's counter. The
+    // one exception is not the bridge's: when this machine starves the simulator, it drops the
+    // frames it is over 250 ms late for (as an overrun unit would) and counts them in its report as
+    // `late`. Frames dropped before the bridge opened the port, or after the status above, leave no
+    // gap in it and do not count; a gap beyond the late drops (the bridge not reading) fails.
     let OverLink { bridge, rec, sim, .. } = link;
     let (_, report) = sim.interrupt(Duration::from_secs(15));
     let reports: Vec<serde_json::Value> =
@@ -425,7 +426,7 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
         let gaps = u["device_seq_gaps"].as_u64().unwrap();
         let (dropped, late) = (r["dropped"].as_u64().unwrap(), r["late"].as_u64().unwrap());
         assert!(
-            dropped == late && gaps <= late,
+            gaps <= late,
             "{sou}: the bridge saw {gaps} gaps in the unit's frames; the simulator dropped {dropped}, {late} of them late: frames lost between the unit and the bridge: {u}"
         );
         if late > 0 {
