@@ -371,6 +371,16 @@ fn stream_start(streams: &mut BTreeMap<StreamId, Stream>, snapshot: Option<&Snap
     }
 }
 
+/// The key a stream's samples are published on: `kind` "raw" is a raw-mode unit's frames, anything
+/// else its fused samples.
+fn stream_key(rig: &str, kind: &str, sou: &str) -> String {
+    if kind == "raw" {
+        keys::raw(rig, sou)
+    } else {
+        keys::sou(rig, sou)
+    }
+}
+
 /// A stream of the same SOU and bridge run as `id` (its other kind), if the session has one.
 fn same_sou<'a>(streams: &'a mut BTreeMap<StreamId, Stream>, id: &StreamId) -> Option<&'a mut Stream> {
     streams.iter_mut().find(|(k, _)| k.rig == id.rig && k.sou == id.sou && k.epoch == id.epoch && k.kind != id.kind).map(|(_, s)| s)
@@ -385,7 +395,7 @@ fn add_unseen(streams: &mut BTreeMap<StreamId, Stream>, rig: &str, snapshot: &Sn
     for (sou, &(n, raw)) in next {
         let kinds: &[&str] = if raw { &["sou", "raw"] } else { &["sou"] };
         for kind in kinds {
-            let key = if *kind == "raw" { keys::raw(rig, sou) } else { keys::sou(rig, sou) };
+            let key = stream_key(rig, kind, sou);
             let id = StreamId { rig: rig.to_string(), kind: kind.to_string(), sou: sou.clone(), epoch: *epoch };
             if streams.contains_key(&id) || !records(sub_keys, &key) {
                 continue;
@@ -709,7 +719,7 @@ async fn fill_gaps(state: &Shared, config: &RecorderConfig, session: &zenoh::Ses
         return false;
     }
     for (id, ranges) in wanted {
-        let key = if id.kind == "raw" { keys::raw(&id.rig, &id.sou) } else { keys::sou(&id.rig, &id.sou) };
+        let key = stream_key(&id.rig, &id.kind, &id.sou);
         for (from, to) in ranges {
             let mut a = from;
             // The bridge serves a bounded page per query and says where to continue.
@@ -765,11 +775,8 @@ struct Page {
 /// One history query for `from..=to` of a stream (docs/wire.md, "history queryable").
 async fn fetch(session: &zenoh::Session, id: &StreamId, from: u64, to: u64) -> Page {
     let range = SeqRange { epoch: id.epoch, from, to };
-    let (hkey, key) = if id.kind == "raw" {
-        (keys::bridge_raw_history(&id.rig, &id.sou), keys::raw(&id.rig, &id.sou))
-    } else {
-        (keys::bridge_history(&id.rig, &id.sou), keys::sou(&id.rig, &id.sou))
-    };
+    let hkey = if id.kind == "raw" { keys::bridge_raw_history(&id.rig, &id.sou) } else { keys::bridge_history(&id.rig, &id.sou) };
+    let key = stream_key(&id.rig, &id.kind, &id.sou);
     let selector = format!("{hkey}?{}", range.to_parameters());
     let mut page = Page { samples: Vec::new(), answer: Answer::None };
     let Ok(replies) = session

@@ -363,7 +363,8 @@ async fn lossy_link_with_blackout_loses_nothing() {
 /// raw frames and fused samples, all recorded across the link) while the link drops 90 % of its
 /// packets and then everything for longer than Zenoh's lease. The bridge puts from its port tasks,
 /// so a put must never make them fall behind the serial ports: its safety log keeps the units' rate
-/// throughout, no frame goes missing between a unit and the bridge, and the recorder loses nothing.
+/// throughout, no frame goes missing between a unit and the bridge (frames a starved simulator drops
+/// for running late excepted: see the end), and the recorder loses nothing.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
     if let Some(why) = root_test_unavailable(&["ip", "nft"]) {
