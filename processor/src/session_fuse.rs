@@ -10,10 +10,12 @@
 //!   ([`crate::raw_session::clock_segments`]);
 //! * the magnetometer only when its fresh bit is set; an overflow skips that update;
 //! * a missing sensor is not fused and is missing in the output (`nan` in Table 4); a frozen one
-//!   (accelerometer and gyro counts unchanged for 1 s) is fused but written as missing; a skipped
-//!   row (bad Δt) is missing — the bridge's rules;
+//!   (accelerometer and gyro counts unchanged for 1 s: a stuck sensor) is treated as missing from
+//!   then until its counts change, never fed to a filter (stuck values look like perfect rest, and
+//!   the offline filter's backward pass would carry them into the real data before them); a
+//!   skipped row (bad Δt) is missing — the bridge's rules;
 //! * a hole in a sensor's data — more than [`HOLE_US`] (50 ms) between its frames (the sensor
-//!   missing, frames lost), a unit reset or a bridge restart — starts the filter again after it
+//!   missing or frozen, frames lost), a unit reset or a bridge restart — starts the filter again after it
 //!   (the orientation across it is unknown), keeping the gyro-bias estimate.
 //!
 //! `--filter vqf` is the bridge's online VQF run the bridge's way (nominal 5 ms / 10 ms periods at
@@ -92,7 +94,8 @@ const HOLE_US: u64 = 50_000;
 
 const B_FRESH: u8 = 1;
 const B_OVERFLOW: u8 = 2;
-const B_FROZEN: u8 = 4;
+/// A row of a stuck sensor's last second before it was found frozen: left out of the offline filter.
+const B_STUCK: u8 = 4;
 
 /// One sensor's frames, as compact as the filters allow (28 bytes a row); counts are converted to
 /// SI units when a filter asks for a row.
@@ -116,7 +119,7 @@ pub struct SensorCounts {
     pub frames: u64,
     pub present: u64,
     pub missing: u64,
-    /// Present rows inside a frozen stretch (fused, written as missing).
+    /// Present rows inside a frozen stretch (not fused, written as missing).
     pub frozen: u64,
     pub mag_fresh: u64,
     pub mag_overflow: u64,
@@ -166,21 +169,20 @@ impl<'a> SensorRows<'a> {
         }
     }
 
-    fn frozen(&self, i: usize) -> bool {
-        self.bits[i] & B_FROZEN != 0
-    }
-
     /// Whether row `i` starts a run (the first row, or the first after a hole).
     fn run_start(&self, i: usize) -> bool {
         self.dt_us[i] == NO_DT
     }
 
-    /// The runs as (first row, rows).
+    /// The offline filter's runs as (first row, rows): split at holes, without stuck rows.
     fn runs(&self) -> Vec<(usize, usize)> {
         let mut v: Vec<(usize, usize)> = Vec::new();
         for i in 0..self.len() {
+            if self.bits[i] & B_STUCK != 0 {
+                continue;
+            }
             match v.last_mut() {
-                Some(r) if !self.run_start(i) => r.1 += 1,
+                Some(r) if !self.run_start(i) && r.0 + r.1 == i => r.1 += 1,
                 _ => v.push((i, 1)),
             }
         }
@@ -218,6 +220,8 @@ impl<'a> SensorRows<'a> {
         let mut prev_frame: Option<Frame> = None;
         let mut last_present_us: Option<u64> = None;
         let mut last_counts: Option<([i16; 6], u64)> = None;
+        // Rows kept since the counts last changed, and whether they are marked stuck already.
+        let (mut stretch, mut marked) = (0usize, false);
         let mut r = spool.read()?;
         let mut i = 0u64;
         let mut seg_pending = true;
@@ -230,6 +234,7 @@ impl<'a> SensorRows<'a> {
                 }
                 last_present_us = None;
                 last_counts = None;
+                (stretch, marked) = (0, false);
                 seg_pending = true;
             }
             let frame_dt_us = if boundary { None } else { prev_frame.map(|p| f.device.t_us - p.device.t_us) };
@@ -238,6 +243,7 @@ impl<'a> SensorRows<'a> {
             let Some(imu) = f.sensors[k] else {
                 c.missing += 1;
                 last_counts = None;
+                (stretch, marked) = (0, false);
                 continue;
             };
             c.present += 1;
@@ -254,10 +260,22 @@ impl<'a> SensorRows<'a> {
                 Some((s, since)) if s == six => unit_us.saturating_sub(since) >= FROZEN_AFTER_US,
                 _ => {
                     last_counts = Some((six, unit_us));
+                    (stretch, marked) = (0, false);
                     false
                 }
             };
-            c.frozen += frozen as u64;
+            if frozen {
+                // Not a measurement: like a missing row, and a stretch longer than a hole starts
+                // the filter again after it. In hindsight the second before the detection was
+                // stuck too: the offline filter leaves it out as well.
+                if !marked {
+                    let n = rows.bits.len();
+                    rows.bits[n - stretch..].iter_mut().for_each(|b| *b |= B_STUCK);
+                    marked = true;
+                }
+                c.frozen += 1;
+                continue;
+            }
             let dt_us = match last_present_us {
                 Some(l) if unit_us - l <= HOLE_US => (unit_us - l) as u32,
                 _ => NO_DT,
@@ -272,10 +290,11 @@ impl<'a> SensorRows<'a> {
                 seg_pending = false;
             }
             rows.counts.push(imu.counts());
-            rows.bits.push(((fresh as u8) * B_FRESH) | ((overflow as u8) * B_OVERFLOW) | ((frozen as u8) * B_FROZEN));
+            rows.bits.push(((fresh as u8) * B_FRESH) | ((overflow as u8) * B_OVERFLOW));
             rows.ranges.push(f.ranges);
             rows.dt_us.push(dt_us);
             rows.frame.push((i - 1) as u32);
+            stretch += 1;
         }
         Ok((rows, c, first_dt))
     }
@@ -367,8 +386,6 @@ fn run_vqf(rows: &SensorRows, first_dt: Option<f64>, c: &mut SensorCounts, out: 
         let q = if o.skipped.is_some() {
             c.skipped += 1;
             None
-        } else if rows.frozen(i) {
-            None
         } else {
             unit_quat(v.quaternion().to_array())
         };
@@ -406,8 +423,6 @@ impl OfflineSink for OfflineWriter<'_, '_> {
         let q = if !o.used {
             self.c.skipped += 1;
             None
-        } else if self.rows.frozen(i) {
-            None
         } else {
             unit_quat(o.quat)
         };
@@ -439,8 +454,10 @@ fn run_vqf_offline(rows: &SensorRows, c: &mut SensorCounts, out: &mut QuatWriter
     let nominal = SamplePeriods { gyr_s: NOMINAL_GYR_S, acc_s: NOMINAL_GYR_S, mag_s: NOMINAL_MAG_S };
     let periods = {
         // 9 bytes a row, freed before the filter's own memory is taken.
-        let dt: Vec<f64> = (0..rows.len()).map(|i| rows.dt(i).unwrap_or(f64::NAN)).collect();
-        let fresh: Vec<bool> = rows.bits.iter().map(|b| b & B_FRESH != 0).collect();
+        // Stuck rows measure nothing.
+        let stuck = |i: usize| rows.bits[i] & B_STUCK != 0;
+        let dt: Vec<f64> = (0..rows.len()).map(|i| if stuck(i) { f64::NAN } else { rows.dt(i).unwrap_or(f64::NAN) }).collect();
+        let fresh: Vec<bool> = (0..rows.len()).map(|i| rows.bits[i] & B_FRESH != 0 && !stuck(i)).collect();
         measure_periods(&dt, (!rows.imu_only).then_some(&fresh[..]), &nominal)
     };
     let mut sink = OfflineWriter { rows, offset: 0, out, c, last_bias: None, rest: 0, err: None };
@@ -492,8 +509,6 @@ fn run_madgwick<T: Real>(rows: &SensorRows, beta: f64, mode: Mode, c: &mut Senso
         let k = filter.update(v(si.gyr), v(si.acc), mag.map(v), T::from_f64(dt));
         let q = if k.is_skipped() {
             c.skipped += 1;
-            None
-        } else if rows.frozen(i) {
             None
         } else {
             let q: Quat<T> = filter.quaternion();

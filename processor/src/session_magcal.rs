@@ -11,7 +11,9 @@
 //! missing directions, and a fit would then look good on the samples and be wrong elsewhere.
 //!
 //! If the unit was held still for a few seconds (≥ 2 s of gyro and accelerometer steady), the mean
-//! gyro over the longest such stretch is written as `gyro_bias_dps`, the bias start value.
+//! gyro over the longest such stretch is written as `gyro_bias_dps`, the bias start value. A stuck
+//! sensor (not one count changed in a half-second block; a real sensor's noise always moves one) is
+//! not still: its samples, the magnetometer's too, are left out and reported.
 //!
 //! Quality figures per sensor: samples, the field magnitude, the residual (std/mean of the corrected
 //! magnitude, and before correction), the coverage, the semi-axes.
@@ -53,6 +55,8 @@ pub struct SensorFit {
     pub samples: usize,
     /// Overflowing samples left out.
     pub overflow: u64,
+    /// Samples of a stuck sensor left out (half-second blocks in which no count changed).
+    pub stuck: u64,
     /// Mean gyro over the longest still stretch (°/s) and its length (s), if there was one.
     pub gyro_bias_dps: Option<([f64; 3], f64)>,
 }
@@ -84,6 +88,9 @@ impl SensorFit {
         }
         if self.overflow > 0 {
             s += &format!(", {} overflowing samples left out", self.overflow);
+        }
+        if self.stuck > 0 {
+            s += &format!(", {} samples of a stuck sensor left out", self.stuck);
         }
         s
     }
@@ -136,6 +143,8 @@ struct Gather {
     /// The current still run: start µs, end µs, gyro sum (°/s), samples.
     run: Option<(u64, u64, [f64; 3], u64)>,
     best: Option<(u64, [f64; 3], u64)>,
+    /// Samples in stuck blocks (left out).
+    stuck: u64,
 }
 
 #[derive(Clone, Copy)]
@@ -148,6 +157,8 @@ struct Block {
     amax: f64,
     gsum: [f64; 3],
     n: u64,
+    /// Fresh magnetometer samples kept before this block.
+    mag_at: usize,
 }
 
 impl Gather {
@@ -162,6 +173,16 @@ impl Gather {
 
     fn end_block(&mut self) {
         let Some(b) = self.block.take() else { return };
+        // Not one count changed in half a second: a stuck sensor (a real one's noise always moves
+        // a count), not a still one. Its samples are not measurements: the magnetometer's are
+        // dropped too, and the still run ends.
+        let stuck = b.n >= 2 && (0..3).all(|i| b.gmax[i] == b.gmin[i]) && b.amax == b.amin;
+        if stuck {
+            self.mag.truncate(b.mag_at);
+            self.stuck += b.n;
+            self.end_run();
+            return;
+        }
         let still = (0..3).all(|i| b.gmax[i] - b.gmin[i] <= STILL_GYR_DPS) && b.amax - b.amin <= STILL_ACC_G && b.last - b.start >= BLOCK_US * 8 / 10;
         if still {
             let r = self.run.get_or_insert((b.start, b.start, [0.0; 3], 0));
@@ -203,7 +224,8 @@ impl Gather {
         let g = imu.gyr.map(|c| c as f64 * dps);
         let a = imu.acc.map(|c| c as f64 * gpc);
         let an = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
-        let b = self.block.get_or_insert(Block { start: t, last: t, gmin: g, gmax: g, amin: an, amax: an, gsum: [0.0; 3], n: 0 });
+        let mag_at = self.mag.len() - (fl & flags::mag_fresh(k) != 0 && fl & flags::mag_overflow(k) == 0) as usize;
+        let b = self.block.get_or_insert(Block { start: t, last: t, gmin: g, gmax: g, amin: an, amax: an, gsum: [0.0; 3], n: 0, mag_at });
         b.last = t;
         #[allow(clippy::needless_range_loop, reason = "per-axis arithmetic over four arrays")]
         for i in 0..3 {
@@ -322,7 +344,7 @@ fn fit_sensor(node: &str, g: Gather) -> Result<SensorFit, Refusal> {
         ));
     }
     let gyro_bias_dps = g.best.map(|(len, sum, n)| (sum.map(|s| s / n as f64), len as f64 * 1e-6));
-    Ok(SensorFit { node: node.to_string(), cal, coverage: cov, cells, samples: g.mag.len(), overflow: g.overflow, gyro_bias_dps })
+    Ok(SensorFit { node: node.to_string(), cal, coverage: cov, cells, samples: g.mag.len(), overflow: g.overflow, stuck: g.stuck, gyro_bias_dps })
 }
 
 /// `base` with the fits' magnetometer entries (and gyro bias start values) replaced; every other
@@ -413,5 +435,41 @@ mod still_tests {
         for i in 0..3 {
             assert!((b[i] - want[i]).abs() < 0.1, "{b:?} vs {want:?}");
         }
+        assert_eq!(g.stuck, 0, "a real (noisy) still sensor is not stuck");
+    }
+
+    #[test]
+    fn a_stuck_sensor_is_not_still_and_its_samples_are_dropped() {
+        let c = RawSynthConfig::new("N4", Motion::Figure8, 36.0, 0.99);
+        let fr = frames(&c);
+        let frame = |f: &crate::raw_synth::SynthFrame, seq: u32, unit_us: u64| Frame {
+            epoch: 1,
+            seq: seq as u64,
+            t_us: 0,
+            device: mocap_wire::DeviceStamp { seq, t_us: unit_us, flags: f.frame.flags },
+            ranges: f.frame.ranges,
+            sensors: f.frame.sensors,
+        };
+        let (mut real, mut with_stuck) = (Gather::default(), Gather::default());
+        for f in &fr {
+            real.take(&frame(f, f.frame.seq, f.unit_us), 0, false);
+            with_stuck.take(&frame(f, f.frame.seq, f.unit_us), 0, false);
+        }
+        // Then the sensor sticks, mid-turn of the last still stretch: 10 s of its last frame.
+        let last = fr.last().unwrap();
+        for k in 1..=2000u64 {
+            with_stuck.take(&frame(last, last.frame.seq + k as u32, last.unit_us + k * 5000), 0, false);
+        }
+        for g in [&mut real, &mut with_stuck] {
+            g.end_block();
+            g.end_run();
+        }
+        // The longest still stretch is the real one, not the 10 s stuck: they differ by at most
+        // the half-second block the sensor stuck in (real frames in it, so not a stuck block). No
+        // stuck magnetometer sample is kept but that block's.
+        let (r, w) = (real.best.expect("a still stretch").0, with_stuck.best.expect("a still stretch").0);
+        assert!(w.abs_diff(r) <= BLOCK_US, "still {w} µs with the stuck stretch, {r} µs without");
+        assert!(with_stuck.stuck >= 1900, "stuck samples {}", with_stuck.stuck);
+        assert!(with_stuck.mag.len() <= real.mag.len() + 100, "{} magnetometer samples kept of {}", with_stuck.mag.len(), real.mag.len());
     }
 }

@@ -347,8 +347,8 @@ impl Hub {
             d
         });
         // Arrival times are monotonic per SOU by construction of the clock; keep them strictly so
-        // even when two lines arrive in one read.
-        let t_us = t_us.max(s.last_t_us);
+        // when two lines arrive in one read (both carry that read's time): 1 µs apart.
+        let t_us = t_us.max(s.last_t_us + 1);
         s.last_t_us = t_us;
         let sample = SouSample {
             format: WIRE_VERSION,

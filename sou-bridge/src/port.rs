@@ -1,6 +1,7 @@
 //! One task per serial port: where an SOU's bytes are read, framed, parsed and time-stamped.
 //!
-//! The task opens the port, decodes lines with [`SouLineCodec`], stamps each at arrival, hands
+//! The task opens the port, decodes lines with [`SouLineCodec`], stamps each at arrival (the
+//! moment the read that completed it returned, [`ReadStamp`]), hands
 //! accepted lines to the [`Hub`] and then to the log and the publishers (publish.rs). When the port vanishes
 //! (read returns 0 or fails) it closes, drops the SOU's liveliness token and reopens with backoff;
 //! no other port notices. Bad lines are counted by reason and warned about at most once per reason
@@ -157,7 +158,9 @@ async fn read_port(
     cmds: &mut mpsc::Receiver<PortCmd>,
     shutdown: &CancellationToken,
 ) -> Option<String> {
-    let mut framed = FramedRead::with_capacity(stream, SouLineCodec::new(), 1024);
+    // 8 KB a read: a bridge that fell behind drains the port's whole backlog at once, so the last
+    // frame of the read is fresh and its arrival stays on the unit clock's envelope.
+    let mut framed = FramedRead::with_capacity(ReadStamp::new(stream), SouLineCodec::new(), READ_BYTES);
     let mut publish = out.publish.port();
     let mut warn = Warn::new();
     let mut token: Option<zenoh::liveliness::LivelinessToken> = None;
@@ -178,7 +181,7 @@ async fn read_port(
             _ = &mut cancelled => return None,
             Some(cmd) = cmds.recv() => match cmd {
                 PortCmd::Reset(reply) => {
-                    let r = pulse_dtr(framed.get_mut()).await.map_err(|e| format!("{name}: cannot toggle DTR: {e}"));
+                    let r = pulse_dtr(&mut framed.get_mut().inner).await.map_err(|e| format!("{name}: cannot toggle DTR: {e}"));
                     if r.is_ok() {
                         tracing::info!("{name}: reset (DTR pulse)");
                     }
@@ -186,7 +189,9 @@ async fn read_port(
                 }
             },
             item = framed.next() => {
-                let now = Instant::now();
+                // The frame arrived when the read holding its last byte returned, not when the
+                // frames before it in that read were done with.
+                let now = framed.get_ref().at.unwrap_or_else(Instant::now);
                 let t_us = hub.clock.at(now);
                 match item {
                     None => return None,
@@ -270,6 +275,33 @@ async fn read_port(
                 }
             }
         }
+    }
+}
+
+/// Bytes a port read may take.
+const READ_BYTES: usize = 8192;
+
+/// A reader that notes when each read returned data: the arrival of everything in it.
+struct ReadStamp<S> {
+    inner: S,
+    at: Option<Instant>,
+}
+
+impl<S> ReadStamp<S> {
+    fn new(inner: S) -> Self {
+        ReadStamp { inner, at: None }
+    }
+}
+
+impl<S: tokio::io::AsyncRead + Unpin> tokio::io::AsyncRead for ReadStamp<S> {
+    fn poll_read(self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>, buf: &mut tokio::io::ReadBuf<'_>) -> std::task::Poll<std::io::Result<()>> {
+        let me = self.get_mut();
+        let before = buf.filled().len();
+        let r = std::pin::Pin::new(&mut me.inner).poll_read(cx, buf);
+        if matches!(r, std::task::Poll::Ready(Ok(()))) && buf.filled().len() > before {
+            me.at = Some(Instant::now());
+        }
+        r
     }
 }
 

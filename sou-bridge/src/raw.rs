@@ -7,7 +7,7 @@
 //! (the unit's Δt times the estimated rate). A saturated axis is fused as it is, counted and flagged;
 //! a magnetometer overflow skips that magnetometer update; a sensor that is missing, or frozen
 //! (accelerometer and gyro counts unchanged for a second), is published as missing — never as a
-//! valid orientation. No operation here can panic or yield NaN on any frame.
+//! valid orientation — and not fused until its counts change. No operation here can panic or yield NaN on any frame.
 
 use mocap_fusion::{MagInput, Quat, SamplePeriods, Vqf};
 use mocap_wire::calibration::{to_si, ImuSi};
@@ -253,6 +253,12 @@ impl RawUnit {
                     false
                 }
             };
+            if frozen {
+                // A stuck sensor's counts are not measurements: the filter carries on without
+                // them (fed, they would look like perfect rest and pull the gyro-bias estimate).
+                s.stats.frozen += 1;
+                continue;
+            }
             let ImuSi { gyr, acc, mag } = to_si(imu, f.ranges, s.calibration.as_ref());
             let vqf = match &mut s.vqf {
                 Some(v) => v,
@@ -288,10 +294,6 @@ impl RawUnit {
                 _ => MagInput::None,
             };
             let out = vqf.update(gyr, acc, mag_in, dt.filter(|d| *d > 0.0));
-            if frozen {
-                s.stats.frozen += 1;
-                continue;
-            }
             if out.skipped.is_some() {
                 continue;
             }
@@ -407,11 +409,38 @@ mod tests {
         // 285.7 Hz (BROAD's rate), far outside the tracking window around the 5 ms start value.
         let mut u = RawUnit::new("N3");
         for k in 0..1000u32 {
-            u.process(&frame(k, k * 3500, Some(level(0)), None, flags::S0_MAG_FRESH), 1_000_000 + k as u64 * 3500 + 800);
+            // A count of noise: a real sensor's, never frozen.
+            u.process(&frame(k, k * 3500, Some(level((k % 2) as i16)), None, flags::S0_MAG_FRESH), 1_000_000 + k as u64 * 3500 + 800);
         }
         let p = u.sensors[0].vqf.as_ref().unwrap().periods();
         assert!((p.gyr_s - 0.0035).abs() < 1e-7 && (p.acc_s - 0.0035).abs() < 1e-7, "{p:?}");
         assert!((p.mag_s - 0.0035).abs() < 1e-6, "the magnetometer is fresh every frame: {p:?}");
+    }
+
+    #[test]
+    fn a_stuck_sensor_is_not_fused() {
+        // At rest, level and north; then the sensor sticks mid-turn (its last frame repeated:
+        // 30 °/s about z) for 3 s; then it is read again, at rest where it was.
+        let mut u = RawUnit::new("N3");
+        let mut k = 0u32;
+        let mut feed = |u: &mut RawUnit, imu: RawImu| {
+            k += 1;
+            u.process(&frame(k, k * 5000, Some(imu), None, flags::S0_MAG_FRESH), 1_000_000 + k as u64 * 5000 + 1000)
+        };
+        for j in 0..2000 {
+            feed(&mut u, level((j % 3) as i16));
+        }
+        let before = feed(&mut u, level(1)).nodes[0].expect("valid at rest");
+        let stuck = RawImu::from_counts([0, 0, 2048, 0, 0, 492, 160, 0, -290]);
+        for _ in 0..600 {
+            feed(&mut u, stuck);
+        }
+        let after = feed(&mut u, level(2)).nodes[0].expect("valid again once the counts change");
+        // Fed, the stuck 30 °/s would have turned it by up to 60° (the 1 s before the freeze is
+        // found is fused: up to 30°, which VQF's magnetometer correction then pulls back).
+        let (b, a) = (angle_to_identity(&before), angle_to_identity(&after));
+        assert!(a < b + 31.0, "{b}° from level north before the sensor stuck, {a}° after");
+        assert!(u.status()["sensors"][0]["frozen"].as_u64().unwrap() >= 390, "{}", u.status());
     }
 
     #[test]

@@ -109,14 +109,22 @@ impl UnitClock {
         t
     }
 
-    /// Fits the envelope line to the completed blocks (least squares, then again without the blocks
-    /// far above the first line).
+    /// Fits the envelope line to the completed blocks.
+    ///
+    /// The reference is the line under every block that is highest at their mean unit time (the
+    /// lower convex hull's edge across it: Moon, Skelly & Towsley, "Estimation and removal of clock
+    /// skew from network delay measurements", 1999). Blocks that arrived late, however many and
+    /// however they ramp, cannot lift or tilt it while on-time blocks lie on both sides of the
+    /// middle; a least-squares line follows them (a stretch 10 % behind tilted its rate by 0.1 in
+    /// `a_starved_bridge_does_not_tilt_the_rate`).
+    /// The rate is then refined by least squares over the blocks within [`TRIM_US`] of that line,
+    /// which averages the envelope's jitter, and shifted down under all of them.
     fn fit(&mut self) {
         if self.blocks.len() < 2 {
             return;
         }
         let pts: Vec<(f64, f64)> = self.blocks.iter().copied().collect();
-        let Some((r, o)) = line(&pts) else { return };
+        let Some((r, o)) = lower_envelope(&pts) else { return };
         let kept: Vec<(f64, f64)> = pts.iter().copied().filter(|&(x, y)| y - (o + r * x) < TRIM_US).collect();
         let (r, o) = if kept.len() >= 2 { line(&kept).unwrap_or((r, o)) } else { (r, o) };
         // The line must pass under every kept point: shift it down to the lowest residual.
@@ -127,6 +135,39 @@ impl UnitClock {
             self.fits += 1;
         }
     }
+}
+
+/// The line under every point of `pts` (sorted by x) that is highest at their mean x: the edge of
+/// their lower convex hull that spans the mean. None if fewer than two distinct x.
+fn lower_envelope(pts: &[(f64, f64)]) -> Option<(f64, f64)> {
+    // Andrew's monotone chain, lower half: keep only left-to-right counter-clockwise turns.
+    let mut hull: Vec<(f64, f64)> = Vec::with_capacity(pts.len());
+    for &p in pts {
+        if hull.last().is_some_and(|l| l.0 >= p.0) {
+            // Not strictly increasing in x (never, for blocks): keep the lower point.
+            let l = hull.pop().expect("checked");
+            hull.push(if p.1 < l.1 { (l.0, p.1) } else { l });
+            continue;
+        }
+        while hull.len() >= 2 {
+            let (a, b) = (hull[hull.len() - 2], hull[hull.len() - 1]);
+            let cross = (b.0 - a.0) * (p.1 - a.1) - (b.1 - a.1) * (p.0 - a.0);
+            if cross <= 0.0 {
+                hull.pop();
+            } else {
+                break;
+            }
+        }
+        hull.push(p);
+    }
+    if hull.len() < 2 {
+        return None;
+    }
+    let mx = pts.iter().map(|p| p.0).sum::<f64>() / pts.len() as f64;
+    let k = hull.windows(2).position(|w| w[1].0 >= mx).unwrap_or(hull.len() - 2);
+    let (a, b) = (hull[k], hull[k + 1]);
+    let r = (b.1 - a.1) / (b.0 - a.0);
+    r.is_finite().then_some((r, a.1 - r * a.0))
 }
 
 /// Least-squares line y = o + r·x through `pts`; None if degenerate.
@@ -201,6 +242,41 @@ mod tests {
         let tail = |m: &[(f64, f64)]| m[m.len() / 2..].iter().map(|(x, t)| x - t).sum::<f64>() / (m.len() - m.len() / 2) as f64;
         let (ea, eb) = (tail(&ma), tail(&mb));
         assert!((ea - eb).abs() < 500.0, "unit A maps {ea:.0} µs late, unit B {eb:.0} µs");
+    }
+
+    /// A starved bridge falls behind: it reads a port later and later (the port's buffer holds the
+    /// frames) until it catches up. Arrivals in such a stretch are late by a ramp, up to 0.4 s (a
+    /// pty's 4 KB of 52-byte frames), for seconds at a time.
+    fn starved(frames: &mut [(u64, u64, f64)], stretches: &[(f64, f64)]) {
+        for f in frames.iter_mut() {
+            let s = f.2 / 1e6;
+            for &(from, len) in stretches {
+                if (from..from + len).contains(&s) {
+                    // Behind by 10 % of real time, at most 0.4 s; caught up at the stretch's end.
+                    f.1 += (((s - from) * 0.1).min(0.4) * 1e6) as u64;
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_starved_bridge_does_not_tilt_the_rate() {
+        for (rate, burst, seed) in [(1.015, 1_000.0, 11), (0.99, 16_000.0, 12), (1.0, 4_000.0, 13)] {
+            let mut frames = unit(rate, 2e6, 7, burst, 60.0, seed);
+            // From 8 s on; each stretch shorter than half the data before it (no estimator can tell
+            // a longer one from the unit's clock slowing down).
+            starved(&mut frames, &[(8.0, 3.5), (14.0, 6.0), (24.0, 3.0), (31.0, 8.0), (45.0, 5.0)]);
+            let mut c = UnitClock::default();
+            let mut worst = 0.0f64;
+            for &(u, a, truth) in &frames {
+                c.observe(u, a);
+                if truth / 1e6 > 8.0 {
+                    worst = worst.max((c.rate() - rate).abs());
+                }
+            }
+            // 1e-4 of rate error moves a trial's orientation by up to 0.09° (issue 12).
+            assert!(worst < 1e-4, "rate {rate}, burst {burst}: worst rate error {worst:e} while starved");
+        }
     }
 
     #[test]

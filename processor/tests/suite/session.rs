@@ -236,6 +236,50 @@ fn fuse_session_follows_the_truth_and_offline_vqf_is_at_least_as_close() {
 }
 
 #[test]
+fn a_stuck_sensor_at_the_end_leaves_the_offline_fusion_of_the_frames_before_it_alone() {
+    // The same unit recorded twice: once as it was, once with its sensors stuck after it, mid-turn
+    // (its last frame repeated for 3 s, as an I2C bus that hangs leaves a unit sending).
+    let d = tempfile::tempdir().unwrap();
+    let moving = frames(&RawSynthConfig::new("N3", Motion::Mixed, 14.0, 1.0));
+    let mut stuck = moving.clone();
+    let last = moving.last().unwrap().clone();
+    for k in 1..=600u32 {
+        let mut f = last.clone();
+        f.frame.seq = last.frame.seq + k;
+        f.frame.t_us = last.frame.t_us.wrapping_add(5000 * k);
+        f.unit_us = last.unit_us + 5000 * k as u64;
+        f.real_us = last.real_us + 5000.0 * k as f64;
+        stuck.push(f);
+    }
+    let fuse = |name: &str, fr: Vec<SynthFrame>| {
+        let (src, out) = (d.path().join(name), d.path().join(format!("{name}-fused")));
+        write_session(&src, &[Unit { rig: "r", frames: fr, epoch: 1, t0: T0 }], &[]);
+        let (ok, text) = run(&["fuse", src.to_str().unwrap(), "-o", out.to_str().unwrap(), "--filter", "vqf-offline"]);
+        assert!(ok, "{text}");
+        (fused(&out).remove("N3").unwrap(), text)
+    };
+    let ((a, _), (b, text)) = (fuse("moving", moving.clone()), fuse("stuck", stuck));
+    assert!(text.contains("frozen"), "{text}");
+    let mut worst = 0.0f64;
+    for k in 0..moving.len() as u64 {
+        for sensor in 0..2 {
+            match (quat(&a[&k].nodes[sensor]), quat(&b[&k].nodes[sensor])) {
+                (Some(p), Some(q)) => worst = worst.max(p.angle_to(q).to_degrees()),
+                // The recording's own last frame is where the sensor stuck: in hindsight, stuck.
+                (Some(_), None) => assert_eq!(k, moving.len() as u64 - 1, "frame {k} sensor {sensor} lost"),
+                (None, _) => panic!("frame {k} sensor {sensor}: no orientation without the stuck stretch"),
+            }
+        }
+    }
+    for k in moving.len() as u64..b.len() as u64 {
+        assert!(b[&k].nodes.iter().all(Option::is_none), "frame {k} of the stuck sensor was published as valid");
+    }
+    // Fed to the filter, this stuck stretch moves the frames before it by 0.26° (0.15° when only the
+    // second before the freeze was found is fed); in an e2e recording it moved them by up to 11°.
+    assert!(worst < 0.01, "the stuck stretch moved the orientation before it by {worst}°");
+}
+
+#[test]
 fn fuse_session_refuses_bad_input_with_a_clear_message() {
     let d = tempfile::tempdir().unwrap();
     let s = |p: &Path| p.to_str().unwrap().to_string();

@@ -41,6 +41,8 @@ fn play(mut master: std::fs::File, frames: Vec<SynthFrame>, stop: Arc<AtomicBool
                 let (f, at) = if k < frames.len() {
                     (frames[k].frame.clone(), frames[k].real_us)
                 } else {
+                    // After its frames the unit holds the last one: a stuck sensor after a second
+                    // (left out of every filter, and of the offline one from its first frame).
                     last.seq = last.seq.wrapping_add(1);
                     last.t_us = last.t_us.wrapping_add(5000);
                     (last.clone(), frames.last().unwrap().real_us + (k + 1 - frames.len()) as f64 * period)
@@ -106,7 +108,10 @@ async fn regression_issue12_raw_session_refused_and_magnetometer_calibration_pro
     let d = dir.path();
     let (session, loc) = loopback_session().await;
     let rig = "fz";
-    let n3 = RawSynthConfig::new("N3", Motion::Mixed, SECONDS, 1.015);
+    // N3 moves until the test ends, however late a loaded host makes `stop`: its motion does not
+    // depend on the length, so the first SECONDS are the same frames. (Held, its last moving frame
+    // would be data no sensor gives: a turn rate with the accelerometer standing still.)
+    let n3 = RawSynthConfig::new("N3", Motion::Mixed, SECONDS + 120.0, 1.015);
     let mut n4 = RawSynthConfig::new("N4", Motion::Figure8, SECONDS, 0.99);
     n4.seed = 3;
     n4.hard_iron_ut = [H, [-35.0, 12.0, 48.0]];
@@ -154,6 +159,17 @@ async fn regression_issue12_raw_session_refused_and_magnetometer_calibration_pro
     assert!(up.is_some(), "the bridge never saw both raw units");
     let left = Duration::from_secs_f64(SECONDS - 1.0).saturating_sub(started.elapsed());
     tokio::time::sleep(left).await;
+    // A loaded host delivers late: stop only once the bridge has published both units' frames up
+    // to SECONDS − 1 (N4's figure 8 then ends with the 3 s still stretch magcal looks for).
+    let upto = |f: &[SynthFrame]| f.iter().position(|x| x.real_us >= (SECONDS - 1.0) * 1e6).unwrap_or(f.len()) as u64;
+    let (want3, want4) = (upto(&f3), upto(&f4));
+    let published = eventually(Duration::from_secs(60), || async {
+        let st = query_json(&session, &status_key, None).await?;
+        let next = |sou: &str| st["sous"].as_array()?.iter().find(|u| u["sou"] == sou)?["next_seq"].as_u64();
+        (next("N3")? >= want3 && next("N4")? >= want4).then_some(())
+    })
+    .await;
+    assert!(published.is_some(), "the bridge never published the units' first {} s", SECONDS - 1.0);
     let (ok, o) = ctl(&["stop"]);
     assert!(ok, "stop: {o}");
     let s1 = out.join("s1");
