@@ -414,7 +414,14 @@ fn unit(
             next_line = Instant::now(); // fell far behind (machine busy): do not burst
         }
     }
+    linger();
     rep
+}
+
+/// The run is over, not the unit unplugged: give the reader time to take what is still in the
+/// pty's buffer before the master closes (which discards it).
+fn linger() {
+    std::thread::sleep(Duration::from_millis(250));
 }
 
 /// One simulated MPU-9250 and the firmware's Madgwick filter fed from it.
@@ -617,6 +624,7 @@ fn unit_v3(
             rep.dropped += 1;
         }
     }
+    linger();
     rep
 }
 
