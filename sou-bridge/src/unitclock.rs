@@ -115,8 +115,8 @@ impl UnitClock {
     /// lower convex hull's edge across it: Moon, Skelly & Towsley, "Estimation and removal of clock
     /// skew from network delay measurements", 1999). Blocks that arrived late, however many and
     /// however they ramp, cannot lift or tilt it while on-time blocks lie on both sides of the
-    /// middle; a least-squares line follows them (a stretch 10 % behind tilted its rate by 0.1 in
-    /// `a_starved_bridge_does_not_tilt_the_rate`).
+    /// middle; a least-squares line follows them (stretches 10 % behind tilted its rate by 9e-3 in
+    /// `a_starved_bridge_does_not_tilt_the_rate`; this fit keeps it under 1e-4).
     /// The rate is then refined by least squares over the blocks within [`TRIM_US`] of that line,
     /// which averages the envelope's jitter, and shifted down under all of them.
     fn fit(&mut self) {
