@@ -61,12 +61,14 @@ if ! "$ref_venv/bin/python" -c "import ahrs, numpy, scipy, bvh, vqf, importlib.m
   "$ref_venv/bin/pip" install -q --disable-pip-version-check ahrs==0.4.0 numpy scipy bvh==0.3 vqf==2.1.2
 fi
 
-# The Python package's tests (python/tests): pytest, Zenoh, MCAP, pandas, matplotlib, an OSC receiver.
+# The Python package's tests (python/tests): pytest, Zenoh, MCAP, pandas, matplotlib, an OSC receiver,
+# and a setuptools that builds wheels itself (≥ 70.1: the e2e test's `pip install --no-build-isolation
+# ./python` fails with "invalid command 'bdist_wheel'" on the 65.5 a Python 3.11 venv starts with).
 py_venv="$venvs/py"
-if ! "$py_venv/bin/python" -c "import pytest, zenoh, mcap, pandas, matplotlib, pythonosc" >/dev/null 2>&1; then
-  echo "install-test-deps: pytest, eclipse-zenoh==1.10.2, mcap, pandas, matplotlib, python-osc into $py_venv"
+if ! "$py_venv/bin/python" -c "import pytest, zenoh, mcap, pandas, matplotlib, pythonosc; from setuptools.command.bdist_wheel import bdist_wheel" >/dev/null 2>&1; then
+  echo "install-test-deps: pytest, eclipse-zenoh==1.10.2, mcap, pandas, matplotlib, python-osc, setuptools>=70.1 into $py_venv"
   "$py" -m venv "$py_venv"
-  "$py_venv/bin/pip" install -q --disable-pip-version-check pytest eclipse-zenoh==1.10.2 mcap pandas matplotlib python-osc setuptools
+  "$py_venv/bin/pip" install -q --disable-pip-version-check pytest eclipse-zenoh==1.10.2 mcap pandas matplotlib python-osc "setuptools>=70.1"
 fi
 
 # Blender 3.4's own Python (3.10) imports the abi3 zenoh wheel from a folder holding only it.
