@@ -156,6 +156,14 @@ pub struct UnitReport {
     /// v3: frames dropped because the simulator ran over 250 ms late for them (a starved machine),
     /// as an overrun unit would.
     pub late: u64,
+    /// Lines or frames dropped while no program had the port open (also in `dropped`): the pty's
+    /// buffer (≈ 19 KB) filled before the bridge opened it or between an unplug and the reopen,
+    /// as bytes pile up in an adapter nobody reads.
+    pub unheard: u64,
+    /// Stretches of such drops. A reader that then opens the port first reads the frames the
+    /// buffer held from before the stretch, so each can leave one gap in the unit's counter that
+    /// is nobody's fault.
+    pub unheard_runs: u64,
     pub garbage_bursts: u64,
     pub torn: u64,
     pub unplugs: u64,
@@ -199,6 +207,27 @@ fn relink(link: &Path, target: &Path) -> std::io::Result<()> {
     let _ = std::fs::remove_file(&tmp);
     std::os::unix::fs::symlink(target, &tmp)?;
     std::fs::rename(&tmp, link)
+}
+
+/// Whether no program has the pty's slave end open (the master then polls as hung up).
+fn unheard(master: &File) -> bool {
+    use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
+    use std::os::fd::AsFd;
+    let mut fds = [PollFd::new(master.as_fd(), PollFlags::POLLOUT)];
+    poll(&mut fds, PollTimeout::ZERO).is_ok() && fds[0].revents().is_some_and(|r| r.contains(PollFlags::POLLHUP))
+}
+
+impl UnitReport {
+    /// Counts a line or frame the port did not take.
+    fn dropped(&mut self, master: &File, streak: &mut bool) {
+        self.dropped += 1;
+        if unheard(master) {
+            self.unheard += 1;
+            self.unheard_runs += u64::from(!std::mem::replace(streak, true));
+        } else {
+            *streak = false;
+        }
+    }
 }
 
 /// Writes all of `bytes` or gives up after a short while (nobody reading). Returns whether all went.
@@ -318,6 +347,7 @@ fn unit(
     wall0: u64,
 ) -> UnitReport {
     let mut rep = UnitReport { sou: sou.clone(), link: link.clone(), start_us: wall0, format: config.format.name(), ..Default::default() };
+    let mut unheard_streak = false;
     let mut g = Gauss::new(config.seed.wrapping_mul(1000).wrapping_add(index as u64));
     let body = motion.body();
     let nodes: Vec<usize> = (0..2).filter_map(|k| body.index_of(&mocap_body::node_id(&sou, k))).collect();
@@ -399,6 +429,7 @@ fn unit(
             next_torn = now + Duration::from_secs_f64(g.rng.gen_range(4.0..6.0));
         } else if write_nonblocking(&mut pty.master, format!("{line}\r\n").as_bytes()) {
             rep.lines += 1;
+            unheard_streak = false;
             if let Some(tr) = &truth {
                 let us = wall0 + start.elapsed().as_micros() as u64;
                 if let Ok(mut w) = tr.lock() {
@@ -406,7 +437,7 @@ fn unit(
                 }
             }
         } else {
-            rep.dropped += 1;
+            rep.dropped(&pty.master, &mut unheard_streak);
         }
         let jitter = g.rng.gen_range(-0.2..0.2);
         next_line += Duration::from_secs_f64(period * (1.0 + jitter));
@@ -545,6 +576,7 @@ fn unit_v3(
     wall0: u64,
 ) -> UnitReport {
     let mut rep = UnitReport { sou: sou.clone(), link: link.clone(), start_us: wall0, format: "v3", ..Default::default() };
+    let mut unheard_streak = false;
     let mut g = Gauss::new(config.seed.wrapping_mul(1000).wrapping_add(index as u64));
     let body = motion.body();
     let mount: Vec<Rot> = (0..2).map(|_| g.small_rotation(config.mounting_deg / 2.5)).collect();
@@ -614,6 +646,7 @@ fn unit_v3(
             next_torn = now + Duration::from_secs_f64(g.rng.gen_range(4.0..6.0));
         } else if write_nonblocking(&mut pty.master, &wire) {
             rep.lines += 1;
+            unheard_streak = false;
             if let Some(tr) = &truth {
                 let us = wall0 + (f.t * 1e6).round() as u64;
                 if let Ok(mut w) = tr.lock() {
@@ -621,7 +654,7 @@ fn unit_v3(
                 }
             }
         } else {
-            rep.dropped += 1;
+            rep.dropped(&pty.master, &mut unheard_streak);
         }
     }
     linger();
@@ -637,5 +670,46 @@ mod tests {
         assert_eq!("garbage,unplug".parse::<Faults>().unwrap(), Faults { garbage: true, torn: false, unplug: true });
         assert_eq!("all".parse::<Faults>().unwrap(), Faults { garbage: true, torn: true, unplug: true });
         assert!("fire".parse::<Faults>().unwrap_err().contains("fire"));
+    }
+
+    /// Frames the pty drops before anyone opens it are told apart from those a slow reader loses,
+    /// and the reader that opens it late first reads what the buffer held from before the drops.
+    #[test]
+    fn drops_before_the_port_is_opened_are_unheard_and_the_buffer_keeps_the_older_frames() {
+        let mut pty = open_pty().unwrap();
+        let (mut rep, mut streak) = (UnitReport::default(), false);
+        let frame = [0x55u8; 55];
+        let mut written = 0u8;
+        for _ in 0..1000 {
+            if write_nonblocking(&mut pty.master, &frame) {
+                written += u8::from(written < u8::MAX);
+                streak = false;
+            } else {
+                rep.dropped(&pty.master, &mut streak);
+            }
+        }
+        assert!(written > 100 && rep.dropped > 0, "written {written}, dropped {}", rep.dropped);
+        assert_eq!((rep.unheard, rep.unheard_runs), (rep.dropped, 1), "{rep:?}");
+        // Opened now: the buffer's older frames are there to read.
+        let mut port = std::fs::OpenOptions::new().read(true).write(true).open(&pty.slave_path).unwrap();
+        let mut buf = [0u8; 4096];
+        let n = std::io::Read::read(&mut port, &mut buf).unwrap();
+        assert!(n >= frame.len() && buf[..n].iter().all(|&b| b == 0x55), "read {n} bytes after the open");
+        // With a reader that does not read, drops are a slow reader's, not unheard.
+        for _ in 0..1000 {
+            if !write_nonblocking(&mut pty.master, &frame) {
+                rep.dropped(&pty.master, &mut streak);
+            }
+        }
+        assert!(rep.dropped > rep.unheard, "{rep:?}");
+        assert_eq!(rep.unheard_runs, 1, "{rep:?}");
+        drop(port);
+        // Closed again (an unplug): a new stretch.
+        for _ in 0..2000 {
+            if !write_nonblocking(&mut pty.master, &frame) {
+                rep.dropped(&pty.master, &mut streak);
+            }
+        }
+        assert_eq!(rep.unheard_runs, 2, "{rep:?}");
     }
 }

@@ -411,11 +411,13 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
         streams.iter().map(|x| x["recovered"].as_u64().unwrap()).sum::<u64>());
     let (ok, v) = verify(&s, d);
     assert!(ok, "verify:\n{v}");
-    // No frame was lost between unit and bridge: every gap the bridge saw in a unit's counter. The
-    // one exception is not the bridge's: when this machine starves the simulator, it drops the
-    // frames it is over 250 ms late for (as an overrun unit would) and counts them in its report as
-    // `late`. Frames dropped before the bridge opened the port, or after the status above, leave no
-    // gap in it and do not count; a gap beyond the late drops (the bridge not reading) fails.
+    // No frame was lost between unit and bridge: every gap the bridge saw in a unit's counter. Two
+    // exceptions are not the bridge's, and the simulator counts both: when this machine starves
+    // it, it drops the frames it is over 250 ms late for (as an overrun unit would: `late`); and
+    // when the bridge opens a port after its buffer (≈ 19 KB, 1.7 s of frames) filled, the frames
+    // dropped before the open are a gap after the buffered ones it then reads (`unheard_runs`,
+    // one gap each; a real adapter's FIFO does the same). A gap beyond those (the bridge not
+    // reading an open port) fails.
     let OverLink { bridge, rec, sim, .. } = link;
     let (_, report) = sim.interrupt(Duration::from_secs(15));
     let reports: Vec<serde_json::Value> =
@@ -426,12 +428,13 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
         // Each gap the bridge saw in the unit's counter holds at least one frame the unit dropped.
         let gaps = u["device_seq_gaps"].as_u64().unwrap();
         let (dropped, late) = (r["dropped"].as_u64().unwrap(), r["late"].as_u64().unwrap());
+        let (unheard, runs) = (r["unheard"].as_u64().unwrap(), r["unheard_runs"].as_u64().unwrap());
         assert!(
-            gaps <= late,
-            "{sou}: the bridge saw {gaps} gaps in the unit's frames; the simulator dropped {dropped}, {late} of them late: frames lost between the unit and the bridge: {u}"
+            gaps <= late + runs,
+            "{sou}: the bridge saw {gaps} gaps in the unit's frames; the simulator dropped {dropped}, {late} of them late, {unheard} before the port was open ({runs} stretches): frames lost between the unit and the bridge: {u}"
         );
-        if late > 0 {
-            println!("{sou}: the simulator, starved, dropped {late} frames late; the bridge saw {gaps} gaps");
+        if late + unheard > 0 {
+            println!("{sou}: the simulator dropped {late} frames late (starved) and {unheard} before the bridge opened the port; the bridge saw {gaps} gaps");
         }
     }
     let (ok, _) = bridge.interrupt(Duration::from_secs(15));
