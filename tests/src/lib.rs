@@ -200,6 +200,33 @@ pub async fn collect<T: mocap_wire::Payload + Send + 'static>(
     got
 }
 
+/// Samples `from..=to` from a bridge's history queryable `key` (`keys::bridge_history` or
+/// `keys::bridge_raw_history` of one SOU), following its pages, as a recorder fills a gap.
+pub async fn history<T: mocap_wire::Payload>(session: &zenoh::Session, key: &str, epoch: u64, mut from: u64, to: u64) -> Vec<T> {
+    let mut out = Vec::new();
+    loop {
+        let sel = format!("{key}?epoch={epoch};from={from};to={to}");
+        // Every reply is on the one key: without this, Zenoh keeps only the last (the page's summary).
+        let replies = session.get(sel).consolidation(zenoh::query::ConsolidationMode::None).timeout(Duration::from_secs(30)).await.expect("history query");
+        let mut next = None;
+        while let Ok(r) = replies.recv_async().await {
+            let Ok(s) = r.result() else { panic!("history error reply on {key}") };
+            let bytes = s.payload().to_bytes();
+            match mocap_wire::decode::<T>(&bytes) {
+                Ok(x) => out.push(x),
+                Err(_) => {
+                    let v: serde_json::Value = serde_json::from_slice(&bytes).expect("history page trailer");
+                    next = v["next"].as_u64();
+                }
+            }
+        }
+        match next {
+            Some(n) if n <= to => from = n,
+            _ => return out,
+        }
+    }
+}
+
 /// Liveliness events per SOU of `rig`, in arrival order: (SOU id, Put = appeared / Delete = gone,
 /// when).
 pub type AliveEvents = std::sync::Arc<std::sync::Mutex<Vec<(String, zenoh::sample::SampleKind, Instant)>>>;

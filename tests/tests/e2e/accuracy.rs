@@ -27,7 +27,7 @@ use std::time::{Duration, Instant};
 
 use mocap_fusion::metrics::rmse_deg;
 use mocap_fusion::{read_columns, read_quaternions, Quat};
-use mocap_tests::{eventually, loopback_session, query_json, test_pty, Proc};
+use mocap_tests::{eventually, history, loopback_session, query_json, test_pty, Proc};
 use mocap_wire::frame::{flags, ranges};
 use mocap_wire::{keys, SouSample, V3Frame};
 use sou_bridge::sim::v3::to_counts;
@@ -129,31 +129,6 @@ fn unit(j: usize, trials: &[Trial]) -> Unit {
 
 fn enu(q: [f64; 4]) -> [f64; 4] {
     Quat::from(q).nwu_to_enu().to_array()
-}
-
-/// Samples `from..=to` of `sou` from the bridge's history queryable (paged), as a recorder fills a gap.
-async fn history(session: &zenoh::Session, rig: &str, sou: &str, epoch: u64, mut from: u64, to: u64) -> Vec<SouSample> {
-    let mut out = Vec::new();
-    loop {
-        let sel = format!("{}?epoch={epoch};from={from};to={to}", keys::bridge_history(rig, sou));
-        let replies = session.get(sel).timeout(Duration::from_secs(30)).await.unwrap();
-        let mut next = None;
-        while let Ok(r) = replies.recv_async().await {
-            let Ok(s) = r.result() else { panic!("history error reply for {sou}") };
-            let bytes = s.payload().to_bytes();
-            match mocap_wire::decode::<SouSample>(&bytes) {
-                Ok(x) => out.push(x),
-                Err(_) => {
-                    let v: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
-                    next = v["next"].as_u64();
-                }
-            }
-        }
-        match next {
-            Some(n) if n <= to => from = n,
-            _ => return out,
-        }
-    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -270,7 +245,7 @@ async fn regression_issue12_broad_as_v3_frames_through_the_bridge_equals_fuse_vq
             while e + 1 < n && by_frame[e + 1].is_none() {
                 e += 1;
             }
-            for s in history(&session, rig, &u.sou, epoch, k as u64, e as u64).await {
+            for s in history::<SouSample>(&session, &keys::bridge_history(rig, &u.sou), epoch, k as u64, e as u64).await {
                 let i = s.seq as usize;
                 by_frame[i] = Some(s);
             }

@@ -3,11 +3,11 @@
 //! the simulator sent whole, each fused close to its true orientation at its true time, and every
 //! fault is counted, never published.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
 use mocap_body::rotation::from_wxyz;
-use mocap_tests::{collect, eventually, loopback_session, query_json, Proc};
+use mocap_tests::{collect, eventually, history, loopback_session, query_json, Proc};
 use mocap_wire::{keys, Orientation, RawSample, SouSample};
 use sou_bridge::sim::v3::parse_truth_line;
 
@@ -47,9 +47,41 @@ async fn v3_units_with_faults_through_the_bridge() {
     for f in &frames {
         by_key.insert((f.sou.clone(), f.seq, f.t_us), f.clone());
     }
-    let sous = sou_got.lock().unwrap().clone();
-    let raws = raw_got.lock().unwrap().clone();
-    assert_eq!(sous.len(), raws.len(), "one raw sample per fused sample");
+    // One raw sample per fused sample, with the same seq. Zenoh's `CongestionControl::Drop` may
+    // shed a put while this machine starves the link's writer (then the first of a frame's two
+    // puts); a recorder takes such samples from the bridge's history, and so does this test. The
+    // bridge's record must pair up exactly, and the network may have lost only a few.
+    let mut sous = sou_got.lock().unwrap().clone();
+    let mut raws = raw_got.lock().unwrap().clone();
+    let live = sous.len() + raws.len();
+    let epochs: BTreeSet<u64> = sous.iter().map(|s| s.epoch).chain(raws.iter().map(|r| r.epoch)).collect();
+    assert_eq!(epochs.len(), 1, "one bridge run, one epoch: {epochs:?}");
+    let epoch = *epochs.first().unwrap();
+    let ids: BTreeSet<String> = sous.iter().map(|s| s.sou.clone()).chain(raws.iter().map(|r| r.sou.clone())).collect();
+    for sou in &ids {
+        let have_sou: BTreeSet<u64> = sous.iter().filter(|s| &s.sou == sou).map(|s| s.seq).collect();
+        let have_raw: BTreeSet<u64> = raws.iter().filter(|r| &r.sou == sou).map(|r| r.seq).collect();
+        let want_raw: BTreeSet<u64> = have_sou.difference(&have_raw).copied().collect();
+        let want_sou: BTreeSet<u64> = have_raw.difference(&have_sou).copied().collect();
+        if let (Some(&a), Some(&b)) = (want_raw.first(), want_raw.last()) {
+            let got = history::<RawSample>(&session, &keys::bridge_raw_history(rig, sou), epoch, a, b).await;
+            raws.extend(got.into_iter().filter(|r| want_raw.contains(&r.seq)));
+        }
+        if let (Some(&a), Some(&b)) = (want_sou.first(), want_sou.last()) {
+            let got = history::<SouSample>(&session, &keys::bridge_history(rig, sou), epoch, a, b).await;
+            sous.extend(got.into_iter().filter(|s| want_sou.contains(&s.seq)));
+        }
+    }
+    let recovered = sous.len() + raws.len() - live;
+    let sou_seqs: BTreeSet<(String, u64)> = sous.iter().map(|s| (s.sou.clone(), s.seq)).collect();
+    let raw_seqs: BTreeSet<(String, u64)> = raws.iter().map(|r| (r.sou.clone(), r.seq)).collect();
+    assert_eq!(sou_seqs.len(), sous.len(), "a fused sample published twice");
+    assert_eq!(raw_seqs.len(), raws.len(), "a raw sample published twice");
+    assert_eq!(sou_seqs, raw_seqs, "one raw sample per fused sample, same seq ({recovered} taken from the bridge's history)");
+    assert!(recovered * 20 <= live, "{recovered} of {live} samples only in the bridge's history: published samples went missing");
+    if recovered > 0 {
+        println!("{recovered} samples the network dropped taken from the bridge's history");
+    }
     let mut matched = 0;
     let (mut errs, mut dts) = (Vec::new(), Vec::new());
     for s in &sous {
