@@ -22,6 +22,15 @@
 //! (`secure::roles_hold_for_every_identity` caught it). Whatever a port task calls must never wait
 //! on the thread that drains Zenoh's queue.
 //!
+//! The same lock bounds how long a put can wait even without that: zenoh-ext replies to a
+//! recovery query from inside its cache's read lock, and a put must take the write lock. With the
+//! default `Block` replies, a reply on a stalled link waits up to Zenoh's `wait_before_close` (5 s),
+//! and the port task behind it stopped reading for that long (a unit dropped 648 frames on a full
+//! port buffer in `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units`). So the
+//! cache replies with `CongestionControl::Drop`: at most `wait_before_drop` (1 ms) per reply while
+//! the link is backed up. A recovery reply so dropped is not lost to a recorder: it fills what is
+//! still missing from the bridge's history queryable (serve.rs), which holds no lock a put needs.
+//!
 //! Publishers live as long as the bridge: a unit unplugged and plugged back, on any port, goes on
 //! with the same publisher and cache.
 
@@ -32,7 +41,7 @@ use std::time::Duration;
 use mocap_wire::keys;
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
-use zenoh_ext::{AdvancedPublisher, AdvancedPublisherBuilderExt, CacheConfig, MissDetectionConfig};
+use zenoh_ext::{AdvancedPublisher, AdvancedPublisherBuilderExt, CacheConfig, MissDetectionConfig, RepliesConfig};
 
 use crate::hub::{Hub, StreamKind};
 
@@ -63,7 +72,13 @@ pub fn declare(
         .declare_publisher(key(rig, kind, sou))
         .congestion_control(CongestionControl::Drop)
         .priority(Priority::DataHigh)
-        .cache(CacheConfig::default().max_samples(settings.cache_samples))
+        // The cache answers a query while holding its lock, which every put needs: its replies
+        // must not wait on a stalled link (the default, `Block`, waits up to 5 s a reply; below).
+        .cache(
+            CacheConfig::default()
+                .max_samples(settings.cache_samples)
+                .replies_config(RepliesConfig::default().congestion_control(CongestionControl::Drop)),
+        )
         .sample_miss_detection(MissDetectionConfig::default().heartbeat(settings.heartbeat))
         .publisher_detection()
         .wait()

@@ -433,9 +433,7 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
             gaps <= late + runs,
             "{sou}: the bridge saw {gaps} gaps in the unit's frames; the simulator dropped {dropped}, {late} of them late, {unheard} before the port was open ({runs} stretches): frames lost between the unit and the bridge: {u}"
         );
-        if late + unheard > 0 {
-            println!("{sou}: the simulator dropped {late} frames late (starved) and {unheard} before the bridge opened the port; the bridge saw {gaps} gaps");
-        }
+        println!("{sou}: the simulator dropped {dropped} frames ({late} late, starved; {unheard} before the bridge opened the port); the bridge saw {gaps} gaps");
     }
     let (ok, _) = bridge.interrupt(Duration::from_secs(15));
     assert!(ok, "bridge did not stop cleanly");
