@@ -27,8 +27,10 @@
 //! default `Block` replies, a reply on a stalled link waits up to Zenoh's `wait_before_close` (5 s),
 //! and the port task behind it stopped reading for that long (a unit dropped 648 frames on a full
 //! port buffer in `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units`). So the
-//! cache replies with `CongestionControl::Drop`: at most `wait_before_drop` (1 ms) per reply while
-//! the link is backed up. A recovery reply so dropped is not lost to a recorder: it fills what is
+//! cache replies with `CongestionControl::Drop`: on a backed-up link the first reply waits at most
+//! `wait_before_drop` (1 ms), and once Zenoh marks the queue congested the rest of the answer drops
+//! at once (zenoh-transport's pipeline), so a whole-cache answer holds the lock about 1 ms, not
+//! the up to 5 s of a `Block` reply. A recovery reply so dropped is not lost to a recorder: it fills what is
 //! still missing from the bridge's history queryable (serve.rs), which holds no lock a put needs.
 //!
 //! Publishers live as long as the bridge: a unit unplugged and plugged back, on any port, goes on
