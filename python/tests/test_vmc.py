@@ -55,7 +55,9 @@ class Receiver:
         d.map("/VMC/Ext/OK", lambda a, *v: self.ok.append(v))
         d.map("/VMC/Ext/T", lambda a, *v: self.t.append(v[0]))
         d.map("/VMC/Ext/Root/Pos", lambda a, *v: self.root.append(v))
-        self.server = osc_server.ThreadingOSCUDPServer(("127.0.0.1", port), d)
+        # One datagram at a time, in arrival order: a threading server hands each to its own
+        # thread, and under load their appends reorder what arrived in order (`T` went back).
+        self.server = osc_server.BlockingOSCUDPServer(("127.0.0.1", port), d)
         threading.Thread(target=self.server.serve_forever, daemon=True).start()
 
     def on_bone(self, addr, name, *v):
