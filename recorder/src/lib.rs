@@ -901,6 +901,18 @@ async fn stop(state: &Shared, config: &RecorderConfig, session: &zenoh::Session)
     Ok(Stopped { dir: a.dir, meta: a.meta, summary })
 }
 
+/// How long a recorder may take to answer `command`. A stop answers when the session is closed:
+/// after up to its `--stop-timeout` of gap filling and the writer's finish (up to 60 s more), so
+/// a fixed minute gave up on stops that then succeeded (seen on a loaded machine after a 14 s
+/// blackout, with `--stop-timeout 60`).
+fn reply_within(command: &str) -> Duration {
+    if command.split_whitespace().next() == Some("stop") {
+        Duration::from_secs(600)
+    } else {
+        Duration::from_secs(60)
+    }
+}
+
 /// Sends a control command to a recorder and returns its replies (one per recorder that answered).
 /// `recorder` may be `*`: the recorders of the rig are found through their status keys, and the
 /// command goes to each one's exact control key (a wildcard query carries no command). A fresh
@@ -923,7 +935,7 @@ pub async fn control(
                 .get(key.clone())
                 .payload(command.to_string())
                 .target(zenoh::query::QueryTarget::All)
-                .timeout(Duration::from_secs(60))
+                .timeout(reply_within(command))
                 .consolidation(zenoh::query::ConsolidationMode::None)
                 .await
                 .map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;

@@ -398,7 +398,9 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
     let sous = st["sous"].as_array().unwrap();
     assert_eq!(sous.len(), 6, "{st}");
     assert_eq!(st["publish_overflow"], 0, "{st}");
-    link.stop(&net, d, Duration::from_secs(120));
+    let t_stop = std::time::Instant::now();
+    link.stop(&net, d, Duration::from_secs(240));
+    println!("stop took {:.1} s", t_stop.elapsed().as_secs_f64());
     let meta = session_json(&s);
     assert_eq!(meta["status"], "stopped", "{meta}");
     let streams = meta["streams"].as_array().unwrap();
