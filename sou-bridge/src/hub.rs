@@ -346,9 +346,11 @@ impl Hub {
             d.t_us = s.device_clock.unwrap(d.t_us as u32);
             d
         });
-        // Arrival times are monotonic per SOU by construction of the clock; keep them strictly so
-        // when two lines arrive in one read (both carry that read's time): 1 µs apart.
-        let t_us = t_us.max(s.last_t_us + 1);
+        // Arrival times are monotonic per SOU by construction of the clock. Two lines from one
+        // read carry that read's time, equal: not nudged apart, since the safety log writes the
+        // port's time and a recorded row must equal its log row (a 1 µs nudge crossed a
+        // millisecond now and then and failed the secure soak's row comparison).
+        let t_us = t_us.max(s.last_t_us);
         s.last_t_us = t_us;
         let sample = SouSample {
             format: WIRE_VERSION,
