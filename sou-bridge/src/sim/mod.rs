@@ -219,7 +219,7 @@ fn unheard(master: &File) -> bool {
 
 impl UnitReport {
     /// Counts a line or frame the port did not take.
-    fn dropped(&mut self, master: &File, streak: &mut bool) {
+    fn count_drop(&mut self, master: &File, streak: &mut bool) {
         self.dropped += 1;
         if unheard(master) {
             self.unheard += 1;
@@ -437,7 +437,7 @@ fn unit(
                 }
             }
         } else {
-            rep.dropped(&pty.master, &mut unheard_streak);
+            rep.count_drop(&pty.master, &mut unheard_streak);
         }
         let jitter = g.rng.gen_range(-0.2..0.2);
         next_line += Duration::from_secs_f64(period * (1.0 + jitter));
@@ -654,7 +654,7 @@ fn unit_v3(
                 }
             }
         } else {
-            rep.dropped(&pty.master, &mut unheard_streak);
+            rep.count_drop(&pty.master, &mut unheard_streak);
         }
     }
     linger();
@@ -679,13 +679,13 @@ mod tests {
         let mut pty = open_pty().unwrap();
         let (mut rep, mut streak) = (UnitReport::default(), false);
         let frame = [0x55u8; 55];
-        let mut written = 0u8;
+        let mut written = 0usize;
         for _ in 0..1000 {
             if write_nonblocking(&mut pty.master, &frame) {
-                written += u8::from(written < u8::MAX);
+                written += 1;
                 streak = false;
             } else {
-                rep.dropped(&pty.master, &mut streak);
+                rep.count_drop(&pty.master, &mut streak);
             }
         }
         assert!(written > 100 && rep.dropped > 0, "written {written}, dropped {}", rep.dropped);
@@ -698,7 +698,7 @@ mod tests {
         // With a reader that does not read, drops are a slow reader's, not unheard.
         for _ in 0..1000 {
             if !write_nonblocking(&mut pty.master, &frame) {
-                rep.dropped(&pty.master, &mut streak);
+                rep.count_drop(&pty.master, &mut streak);
             }
         }
         assert!(rep.dropped > rep.unheard, "{rep:?}");
@@ -707,7 +707,7 @@ mod tests {
         // Closed again (an unplug): a new stretch.
         for _ in 0..2000 {
             if !write_nonblocking(&mut pty.master, &frame) {
-                rep.dropped(&pty.master, &mut streak);
+                rep.count_drop(&pty.master, &mut streak);
             }
         }
         assert_eq!(rep.unheard_runs, 2, "{rep:?}");
