@@ -131,11 +131,16 @@ pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: Cancel
     let out = Outputs { publish: publishers.clone(), log, calibration: calibration.clone() };
     let ports: PortTable = Default::default();
     let tasks = tokio_util::task::TaskTracker::new();
-    tasks.spawn(serve::serve_status(session.clone(), hub.clone(), shutdown.clone()));
-    tasks.spawn(serve::serve_control(session.clone(), hub.clone(), ports.clone(), calibration.clone(), shutdown.clone()));
-    tasks.spawn(serve::serve_history(session.clone(), hub.clone(), hub::StreamKind::Sou, shutdown.clone()));
-    tasks.spawn(serve::serve_history(session.clone(), hub.clone(), hub::StreamKind::Raw, shutdown.clone()));
-    tasks.spawn(serve::watch_connections(session.clone(), hub.clone(), shutdown.clone()));
+    // Queries are answered on threads of their own, never on the port tasks': a reply waits for
+    // room on its querier's link (serve.rs), for up to Zenoh's `wait_before_close` (5 s) when that
+    // link stalls, and a port task behind it on the same thread would stop reading its unit.
+    let serving = ServeRuntime::new()?;
+    let on = serving.handle();
+    tasks.spawn_on(serve::serve_status(session.clone(), hub.clone(), shutdown.clone()), &on);
+    tasks.spawn_on(serve::serve_control(session.clone(), hub.clone(), ports.clone(), calibration.clone(), shutdown.clone()), &on);
+    tasks.spawn_on(serve::serve_history(session.clone(), hub.clone(), hub::StreamKind::Sou, shutdown.clone()), &on);
+    tasks.spawn_on(serve::serve_history(session.clone(), hub.clone(), hub::StreamKind::Raw, shutdown.clone()), &on);
+    tasks.spawn_on(serve::watch_connections(session.clone(), hub.clone(), shutdown.clone()), &on);
     tracing::info!(
         "sou-bridge {} rig {:?} epoch {} ports {:?}",
         env!("CARGO_PKG_VERSION"),
@@ -192,6 +197,39 @@ pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: Cancel
     .await;
     tracing::info!("sou-bridge stopped");
     Ok(())
+}
+
+/// The runtime the bridge's queryables are served on (two threads, `sou-serve`), apart from the
+/// port tasks'; shut down without waiting when the bridge stops (its tasks have ended by then).
+struct ServeRuntime {
+    rt: Option<tokio::runtime::Runtime>,
+    handle: tokio::runtime::Handle,
+}
+
+impl ServeRuntime {
+    fn new() -> anyhow::Result<Self> {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .thread_name("sou-serve")
+            .enable_all()
+            .build()
+            .map_err(|e| anyhow::anyhow!("cannot start the threads that answer queries: {e}"))?;
+        let handle = rt.handle().clone();
+        Ok(ServeRuntime { rt: Some(rt), handle })
+    }
+
+    fn handle(&self) -> tokio::runtime::Handle {
+        self.handle.clone()
+    }
+}
+
+impl Drop for ServeRuntime {
+    fn drop(&mut self) {
+        // Dropped normally, a runtime waits for its threads, which a task of another may not do.
+        if let Some(rt) = self.rt.take() {
+            rt.shutdown_background();
+        }
+    }
 }
 
 /// The ports the configuration names now: explicit paths always, glob matches that exist; each

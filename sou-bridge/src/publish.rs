@@ -7,31 +7,42 @@
 //! `express` costs 10× in throughput and gains nothing in p99 latency at 12 × 100 Hz) and uses
 //! `CongestionControl::Drop`, so a put waits at most Zenoh's `wait_before_drop` (1 ms by default)
 //! for room in a backed-up queue and then drops (FACTS.md: with `Block` a put can stall its caller
-//! for seconds), and a stalled link never stalls the bridge (tested at full raw rate through a
-//! stalled link: `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units`). A dropped
+//! for seconds), so a put alone never stalls the bridge on a stalled link (tested at full raw rate
+//! through one: `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units`; but see the
+//! cache's lock, below). A dropped
 //! sample is still in the cache and in the hub's history, and the end-to-end sequence numbers
 //! reveal the gap.
 //! Putting from the port task itself, not through a publisher thread, saves a thread wake-up per
 //! sample (measured: the handoff was a quarter of the bridge's CPU at 12 sensors × 200 Hz).
 //!
-//! Tried and rejected: running the port tasks on Zenoh's own TX runtime, so that a put wakes
-//! Zenoh's writer on the same thread (19 % less bridge CPU at 12 sensors × 200 Hz, one TCP send and
-//! one thread wake-up per frame). It deadlocks: zenoh-ext's cache answers a query while holding
-//! its lock and waits for room in the link's queue, while a put from the TX thread waits for that
-//! lock, so the queue is never emptied; the recorder's recovery query then times out
-//! (`secure::roles_hold_for_every_identity` caught it). Whatever a port task calls must never wait
-//! on the thread that drains Zenoh's queue.
+//! What a put can still wait for: zenoh-ext answers a recovery query from inside its cache's read
+//! lock, and a put must take the write lock. A reply travels with its *query's* QoS (zenoh
+//! 1.10.2's router sets it, `route_send_response`), and zenoh-ext's AdvancedSubscriber queries with
+//! the default, `Block`: on a stalled link each reply may wait up to Zenoh's `wait_before_close`
+//! (5 s) for room, holding the lock, and a put on that SOU's stream waits behind it. The cache's
+//! own `RepliesConfig` congestion control never reaches a remote querier (an earlier stop set it
+//! to `Drop` believing otherwise; it changed nothing, and `gdb` on a bridge found a cache reply
+//! waiting in a link's queue all the same). So, by zenoh-ext's code, a port task, and the worker
+//! thread it runs on, could stall behind such a reply for as long as the querier's link takes; the
+//! unit's frames wait in the port's buffer meanwhile (a pty holds about 1.7 s of v3 frames, a USB
+//! adapter's tty several seconds) and beyond it would be lost at the unit. **Not reproduced**:
+//! `recorder::cache_queries_over_a_stalled_link_never_stall_a_port` asks for whole caches over a
+//! link stalled one way and lost no frame (two runs); not fixed either, should it show.
+//! The same wait did show for the bridge's own queryables: their replies (history pages of 1,000,
+//! `Block` from the query) ran on the port tasks' threads, and a stalled querier stopped every
+//! port for 5 s a reply (`recorder::history_queries_over_a_stalled_link_never_stall_a_port`:
+//! 309–359 frames lost at each of 6 units). They now reply on threads of their own (lib.rs): 0 lost.
 //!
-//! The same lock bounds how long a put can wait even without that: zenoh-ext replies to a
-//! recovery query from inside its cache's read lock, and a put must take the write lock. With the
-//! default `Block` replies, a reply on a stalled link waits up to Zenoh's `wait_before_close` (5 s),
-//! and the port task behind it stopped reading for that long (a unit dropped 648 frames on a full
-//! port buffer in `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units`). So the
-//! cache replies with `CongestionControl::Drop`: on a backed-up link the first reply waits at most
-//! `wait_before_drop` (1 ms), and once Zenoh marks the queue congested the rest of the answer drops
-//! at once (zenoh-transport's pipeline), so a whole-cache answer holds the lock about 1 ms, not
-//! the up to 5 s of a `Block` reply. A recovery reply so dropped is not lost to a recorder: it fills what is
-//! still missing from the bridge's history queryable (serve.rs), which holds no lock a put needs.
+//! Tried and rejected: running the port tasks on Zenoh's own TX runtime, so that a put schedules
+//! Zenoh's writer on the same thread instead of waking a writer thread (measured on 2026-12-17:
+//! bridge CPU at 12 sensors × 200 Hz down by a sixth, medians of four interleaved pairs 15.96 →
+//! 13.39 %; `futex` calls per frame 1.6 → 0.002). It deadlocks for the reason above: a cache reply
+//! waits, holding the lock, for room in a queue that only the TX thread empties, while that thread
+//! waits in a put for the lock, up to 5 s a reply (`gdb` shows exactly those two waits;
+//! `secure::roles_hold_for_every_identity` fails on the status queries after a cache query, and
+//! `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units` loses 4,867 frames). With two
+//! TX threads (`ZENOH_RUNTIME='(tx: (worker_threads: 2))'`) the secure test passed once, but most
+//! of the saving went too (medians 10.1 → 9.4 %, within the noise).
 //!
 //! Publishers live as long as the bridge: a unit unplugged and plugged back, on any port, goes on
 //! with the same publisher and cache.
@@ -43,7 +54,7 @@ use std::time::Duration;
 use mocap_wire::keys;
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
-use zenoh_ext::{AdvancedPublisher, AdvancedPublisherBuilderExt, CacheConfig, MissDetectionConfig, RepliesConfig};
+use zenoh_ext::{AdvancedPublisher, AdvancedPublisherBuilderExt, CacheConfig, MissDetectionConfig};
 
 use crate::hub::{Hub, StreamKind};
 
@@ -74,13 +85,8 @@ pub fn declare(
         .declare_publisher(key(rig, kind, sou))
         .congestion_control(CongestionControl::Drop)
         .priority(Priority::DataHigh)
-        // The cache answers a query while holding its lock, which every put needs: its replies
-        // must not wait on a stalled link (the default, `Block`, waits up to 5 s a reply; below).
-        .cache(
-            CacheConfig::default()
-                .max_samples(settings.cache_samples)
-                .replies_config(RepliesConfig::default().congestion_control(CongestionControl::Drop)),
-        )
+        // Its replies go with their queries' QoS, whatever a `RepliesConfig` says (module doc).
+        .cache(CacheConfig::default().max_samples(settings.cache_samples))
         .sample_miss_detection(MissDetectionConfig::default().heartbeat(settings.heartbeat))
         .publisher_detection()
         .wait()

@@ -442,6 +442,142 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
     drop(rec);
 }
 
+/// Drops, while it lives, every packet a loopback TCP port sends (nftables, in this namespace): the
+/// peers of a listener on it stop hearing it, while what they send still reaches it.
+struct MuteLoopbackPort(String);
+
+impl MuteLoopbackPort {
+    fn new(port: u16) -> Self {
+        let table = format!("mocapmute{port}");
+        let _ = std::process::Command::new("nft").args(["delete", "table", "inet", &table]).output();
+        sh(&["nft", "add", "table", "inet", &table]);
+        sh(&["nft", &format!("add chain inet {table} out {{ type filter hook output priority 0 ; }}")]);
+        sh(&["nft", &format!("add rule inet {table} out oifname lo tcp sport {port} drop")]);
+        MuteLoopbackPort(table)
+    }
+}
+
+impl Drop for MuteLoopbackPort {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("nft").args(["delete", "table", "inet", &self.0]).output();
+    }
+}
+
+/// History queries from a peer whose link has stalled one way (the bridge's packets to it dropped,
+/// its queries still arriving): each page's replies fill the link's queue and then wait, up to
+/// Zenoh's `wait_before_close` (5 s) a reply (a reply carries its query's `Block`). The bridge
+/// answers queries on threads of its own, so its ports are read on throughout: 6 v3 units at their
+/// full rate lose no frame between unit and bridge. (On the port tasks' threads, each such wait
+/// stopped the ports there for 5 s, longer than a pty's 1.7 s of buffered frames.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn history_queries_over_a_stalled_link_never_stall_a_port() {
+    if let Some(why) = root_test_unavailable(&["nft"]) {
+        println!("SKIPPED history_queries_over_a_stalled_link_never_stall_a_port: {why}");
+        return;
+    }
+    queries_over_a_stalled_link(false).await;
+}
+
+/// The same with zenoh-ext's caches queried instead (`<key>/@adv/**`, as a recorder's recovery
+/// does). A cache answers holding a lock every put of its stream needs (sou-bridge/src/publish.rs),
+/// so a port could stall behind its replies; this is where it would show.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cache_queries_over_a_stalled_link_never_stall_a_port() {
+    if let Some(why) = root_test_unavailable(&["nft"]) {
+        println!("SKIPPED cache_queries_over_a_stalled_link_never_stall_a_port: {why}");
+        return;
+    }
+    queries_over_a_stalled_link(true).await;
+}
+
+/// 6 v3 units at full rate into a bridge; a client of it, subscribed to every stream, keeps asking
+/// for whole pages of every stream's history (or, with `cache`, zenoh-ext's whole cache) while the
+/// bridge's packets to it are dropped for 8 s; then no frame may be missing between unit and bridge.
+async fn queries_over_a_stalled_link(cache: bool) {
+    let _one_at_a_time = crate::full_rate().await;
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let rig = "qstall";
+    let port = mocap_tests::unused_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let sim = Proc::start("sou-sim", &["--dir", d.to_str().unwrap(), "--count", "6", "--rate", "200", "--format", "v3", "--duration", "45", "--boot", "0.2"], d);
+    let glob = format!("{}/ttySOU*@500000", d.display());
+    let log = d.join("bridge.log");
+    let bridge = Proc::start(
+        "sou-bridge",
+        &["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--listen", &ep, "--no-multicast-scouting", "--rescan", "0.2"],
+        d,
+    );
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"{ep}\"]")).unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let s = eventually(Duration::from_secs(20), || {
+        let c = c.clone();
+        async move { zenoh::open(c).await.ok() }
+    })
+    .await
+    .expect("a client session to the bridge");
+    // Every stream, so the link carries the bridge's full load, as a recorder's does.
+    let _all = s.declare_subscriber(format!("mocap/{rig}/**")).callback(|_| {}).await.unwrap();
+    let status = eventually(Duration::from_secs(20), || {
+        let s = s.clone();
+        async move { query_json(&s, &keys::bridge_status(rig), None).await.filter(|v| v["sous"].as_array().is_some_and(|a| a.len() == 6)) }
+    })
+    .await
+    .expect("the bridge's status with 6 units");
+    let epoch = status["epoch"].as_u64().unwrap();
+    let sous: Vec<String> = status["sous"].as_array().unwrap().iter().map(|u| u["sou"].as_str().unwrap().to_string()).collect();
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let lines = || std::fs::read_to_string(&log).map(|t| t.lines().count()).unwrap_or(0);
+    let (l0, t0) = (lines(), std::time::Instant::now());
+    {
+        let _mute = MuteLoopbackPort::new(port);
+        // Shorter than Zenoh's 10 s lease, so the bridge keeps the link (it still hears us).
+        while t0.elapsed() < Duration::from_secs(8) {
+            for sou in &sous {
+                let selectors = match cache {
+                    false => [keys::bridge_history(rig, sou), keys::bridge_raw_history(rig, sou)]
+                        .map(|k| format!("{k}?epoch={epoch};from=0;to=100000000")),
+                    true => [keys::sou(rig, sou), keys::raw(rig, sou)].map(|k| format!("{k}/@adv/**")),
+                };
+                for sel in selectors {
+                    // Fire and forget: the replies cannot reach us while muted.
+                    let _ = s.get(sel).timeout(Duration::from_millis(500)).await;
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(250)).await;
+        }
+    }
+    let (l1, t1) = (lines(), std::time::Instant::now());
+    let rate = (l1 - l0) as f64 / (t1 - t0).as_secs_f64();
+    tokio::time::sleep(Duration::from_secs(6)).await;
+    let mut watch = Proc::start("sou-watch", &["--rig", rig, "--status", "--connect", &ep, "--mode", "client", "--no-multicast-scouting"], d);
+    let (ok, text) = watch.wait_output(Duration::from_secs(20));
+    assert!(ok, "sou-watch --status: {text}");
+    let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("status JSON: {e}: {text}"));
+    let (_, report) = sim.interrupt(Duration::from_secs(15));
+    let reports: Vec<serde_json::Value> =
+        serde_json::from_str(report.trim()).unwrap_or_else(|e| panic!("sou-sim's report: {e}: {report}"));
+    let mut lost = Vec::new();
+    for u in st["sous"].as_array().unwrap() {
+        let sou = u["sou"].as_str().unwrap();
+        let r = reports.iter().find(|r| r["sou"] == sou).unwrap_or_else(|| panic!("no sou-sim report for {sou}: {report}"));
+        let gaps = u["device_seq_gaps"].as_u64().unwrap();
+        let (dropped, late, runs) = (r["dropped"].as_u64().unwrap(), r["late"].as_u64().unwrap(), r["unheard_runs"].as_u64().unwrap());
+        println!("{sou}: the simulator dropped {dropped} frames ({late} late, starved); the bridge saw {gaps} gaps");
+        // As in the stalled-link test above: gaps a starved simulator or a late open explain.
+        if gaps > late + runs {
+            lost.push(format!("{sou}: {gaps} gaps, {dropped} frames dropped at the unit ({late} late)"));
+        }
+    }
+    println!("muted link: the bridge logged {rate:.0} frames/s");
+    assert!(lost.is_empty(), "frames lost between the units and the bridge while a querier's link stalled: {lost:?}");
+    assert!(rate > 0.93 * 1200.0, "the bridge logged {rate:.0} frames/s while a querier's link stalled, the units send 1,200/s");
+    let (ok, _) = bridge.interrupt(Duration::from_secs(15));
+    assert!(ok, "bridge did not stop cleanly");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_unwritable_output_directory_is_a_clear_error() {
     if let Some(why) = root_test_unavailable(&["mount"]) {
