@@ -27,11 +27,14 @@
 //! unit's frames wait in the port's buffer meanwhile (a pty holds about 1.7 s of v3 frames, a USB
 //! adapter's tty several seconds) and beyond it would be lost at the unit. **Not reproduced**:
 //! `recorder::cache_queries_over_a_stalled_link_never_stall_a_port` asks for whole caches over a
-//! link stalled one way and lost no frame (two runs); not fixed either, should it show.
+//! link stalled one way and lost no frame (three runs, one with the bridge before the change
+//! below), while the same cache answers 3,263–3,298 replies over a healthy link; not fixed
+//! either, should it show.
 //! The same wait did show for the bridge's own queryables: their replies (history pages of 1,000,
 //! `Block` from the query) ran on the port tasks' threads, and a stalled querier stopped every
-//! port for 5 s a reply (`recorder::history_queries_over_a_stalled_link_never_stall_a_port`:
-//! 309–359 frames lost at each of 6 units). They now reply on threads of their own (lib.rs): 0 lost.
+//! port for up to 5 s (`recorder::history_queries_over_a_stalled_link_never_stall_a_port`:
+//! 288–360 frames lost at each of 6 units, two runs). They now reply on threads of their own
+//! (lib.rs): 0 lost.
 //!
 //! Tried and rejected: running the port tasks on Zenoh's own TX runtime, so that a put schedules
 //! Zenoh's writer on the same thread instead of waking a writer thread (measured on 2026-12-17:

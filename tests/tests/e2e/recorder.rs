@@ -494,6 +494,7 @@ async fn cache_queries_over_a_stalled_link_never_stall_a_port() {
 /// for whole pages of every stream's history (or, with `cache`, zenoh-ext's whole cache) while the
 /// bridge's packets to it are dropped for 8 s; then no frame may be missing between unit and bridge.
 async fn queries_over_a_stalled_link(cache: bool) {
+    use zenoh::query::{ConsolidationMode, ReplyKeyExpr};
     let _one_at_a_time = crate::full_rate().await;
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
@@ -543,7 +544,8 @@ async fn queries_over_a_stalled_link(cache: bool) {
                 };
                 for sel in selectors {
                     // Fire and forget: the replies cannot reach us while muted.
-                    let _ = s.get(sel).timeout(Duration::from_millis(500)).await;
+                    // (A cache replies on the stream's own key, as zenoh-ext's recovery accepts.)
+                    let _ = s.get(sel).accept_replies(ReplyKeyExpr::Any).consolidation(ConsolidationMode::None).timeout(Duration::from_millis(500)).await;
                 }
             }
             tokio::time::sleep(Duration::from_millis(250)).await;
@@ -552,6 +554,20 @@ async fn queries_over_a_stalled_link(cache: bool) {
     let (l1, t1) = (lines(), std::time::Instant::now());
     let rate = (l1 - l0) as f64 / (t1 - t0).as_secs_f64();
     tokio::time::sleep(Duration::from_secs(6)).await;
+    // Positive control: what was asked for during the stall answers in full over a new link (the
+    // bridge may have closed the stalled one, which this client learns of only at its lease's end).
+    let s = zenoh::open(c.clone()).await.expect("a second client session to the bridge");
+    let control = match cache {
+        false => format!("{}?epoch={epoch};from=0;to=100000000", keys::bridge_history(rig, &sous[0])),
+        true => format!("{}/@adv/**", keys::sou(rig, &sous[0])),
+    };
+    let got = s.get(control.clone()).accept_replies(ReplyKeyExpr::Any).consolidation(ConsolidationMode::None).timeout(Duration::from_secs(5)).await.unwrap();
+    let mut answers = 0;
+    while let Ok(r) = got.recv_async().await {
+        answers += usize::from(r.result().is_ok());
+    }
+    println!("{control}: {answers} replies over the healthy link");
+    assert!(answers > 500, "{control}: {answers} replies after the stall (positive control)");
     let mut watch = Proc::start("sou-watch", &["--rig", rig, "--status", "--connect", &ep, "--mode", "client", "--no-multicast-scouting"], d);
     let (ok, text) = watch.wait_output(Duration::from_secs(20));
     assert!(ok, "sou-watch --status: {text}");
