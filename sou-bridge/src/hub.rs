@@ -400,7 +400,7 @@ impl Hub {
         }
     }
 
-    /// Accepts a raw-mode unit's frame, fused (`p`), from `port` that arrived at `arrival_us`:
+    /// Accepts a raw-mode unit's frame, fused (`p`, which holds its arrival), from `port`:
     /// numbers it once and returns the fused sample (for the log) and both encoded payloads, the
     /// [`SouSample`] on `sou/<SOU>` and the [`RawSample`] on `raw/<SOU>`, with the same seq.
     pub fn accept_raw(
@@ -408,7 +408,6 @@ impl Hub {
         port: &str,
         f: &V3Frame,
         p: &crate::raw::Processed,
-        arrival_us: u64,
         now: Instant,
     ) -> Result<(SouSample, Vec<u8>, Vec<u8>), RejectReason> {
         let epoch = self.epoch();
@@ -433,7 +432,7 @@ impl Hub {
             epoch,
             seq,
             t_us,
-            arrival_us,
+            arrival_us: p.arrival_us,
             device,
             ranges: f.ranges,
             clipped: p.clipped,

@@ -201,6 +201,8 @@ pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: Cancel
 
 /// The runtime the bridge's queryables are served on (two threads, `sou-serve`), apart from the
 /// port tasks'; shut down without waiting when the bridge stops (its tasks have ended by then).
+/// The price of two threads: while replies to a querier on a stalled link wait (up to 5 s, then
+/// Zenoh closes that link), a query from elsewhere may wait as long for its answer.
 struct ServeRuntime {
     rt: Option<tokio::runtime::Runtime>,
     handle: tokio::runtime::Handle,

@@ -229,7 +229,7 @@ async fn read_port(
                             *applied = version;
                         }
                         let p = unit.process(&f, t_us);
-                        match hub.accept_raw(name, &f, &p, t_us, now) {
+                        match hub.accept_raw(name, &f, &p, now) {
                             Ok((sample, sp, rp)) => {
                                 last_valid = Some(now);
                                 if token.is_none() {

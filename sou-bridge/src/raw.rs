@@ -106,8 +106,11 @@ impl Sensor {
 /// What one frame amounted to.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Processed {
-    /// Time of validity on the bridge's clock, Unix µs.
+    /// Time of validity on the bridge's clock, Unix µs: strictly increasing, never after `arrival_us`.
     pub t_us: u64,
+    /// The frame's arrival, Unix µs: its read's time, or 1 µs after the previous frame's when one
+    /// read held both (see [`RawUnit::process`]).
+    pub arrival_us: u64,
     /// The unit's `micros()`, unwrapped.
     pub device_t_us: u64,
     /// The fused orientations (NWU) of the valid sensors.
@@ -124,6 +127,7 @@ pub struct RawUnit {
     last_raw_us: Option<u32>,
     high: u64,
     last_unit_us: Option<u64>,
+    last_arrival_us: Option<u64>,
     last_seq: Option<u32>,
     /// Frames, unit-seq gaps, clock jumps.
     frames: u64,
@@ -144,6 +148,7 @@ impl RawUnit {
             last_raw_us: None,
             high: 0,
             last_unit_us: None,
+            last_arrival_us: None,
             last_seq: None,
             frames: 0,
             seq_gaps: 0,
@@ -210,6 +215,17 @@ impl RawUnit {
                 s.stats.last_mag_us = None;
             }
         }
+        // Frames from one read share its time. The later of two is taken to arrive 1 µs after the
+        // earlier, so that times of validity can both strictly increase and never pass their
+        // arrival (with equal arrivals the clock's clamp to the arrival and its +1 µs against a
+        // repeat contradict: a time of validity 1 µs after its arrival, caught by the firmware
+        // test `v3_through_the_bridge`). Unlike a v1/v2 line's (hub.rs), a frame's log row is
+        // its time of validity, so this never splits a log row from its recorded row.
+        let arrival_us = match self.last_arrival_us {
+            Some(l) if arrival_us <= l => l + 1,
+            _ => arrival_us,
+        };
+        self.last_arrival_us = Some(arrival_us);
         let t_us = self.clock.observe(unit_us, arrival_us);
         let dt = self.last_unit_us.map(|p| unit_us.saturating_sub(p) as f64 * 1e-6 * self.clock.rate());
         self.last_unit_us = Some(unit_us);
@@ -303,7 +319,7 @@ impl RawUnit {
                 *slot = Some(Orientation::Quat { w: q.w / n, x: q.x / n, y: q.y / n, z: q.z / n });
             }
         }
-        Processed { t_us, device_t_us: unit_us, nodes, clipped: clipped::of(&f.sensors) }
+        Processed { t_us, arrival_us, device_t_us: unit_us, nodes, clipped: clipped::of(&f.sensors) }
     }
 
     /// The unit's part of the bridge status: clock, rates, per-sensor fusion state.
@@ -376,6 +392,25 @@ mod tests {
         match o {
             Orientation::Quat { w, .. } => 2.0 * w.abs().min(1.0).acos().to_degrees(),
             _ => f64::NAN,
+        }
+    }
+
+    /// A USB adapter delivers frames in bursts, so one read often holds several: they share its
+    /// time. Their times of validity still strictly increase and none is after its arrival.
+    #[test]
+    fn frames_of_one_read_are_valid_in_order_and_never_after_they_arrived() {
+        let mut u = RawUnit::new("N3");
+        let mut last: Option<Processed> = None;
+        for k in 0..4000u32 {
+            // Reads every 16 ms, each taking the frames of the last 16 ms (three or four), and a
+            // bridge that now and then reads 40 ms late, so the line runs above some arrivals.
+            let read = (k as u64 * 5000 / 16_000 + 1) * 16_000 + if k % 500 < 8 { 40_000 } else { 0 };
+            let p = u.process(&frame(k, k * 5000, Some(level(1)), None, flags::S0_MAG_FRESH), 2_000_000_000 + read);
+            assert!(p.t_us <= p.arrival_us, "frame {k}: valid at {} after its arrival {}", p.t_us, p.arrival_us);
+            if let Some(l) = &last {
+                assert!(p.t_us > l.t_us && p.arrival_us > l.arrival_us, "frame {k}: times must strictly increase");
+            }
+            last = Some(p);
         }
     }
 
