@@ -20,9 +20,10 @@ async fn v3_units_with_faults_through_the_bridge() {
     let sou_got = collect::<SouSample>(&session, &keys::sou_all(rig)).await;
     let raw_got = collect::<RawSample>(&session, &keys::raw_all(rig)).await;
     let glob = format!("{}/ttySOU*@500000", d.display());
+    let bridge_ep = format!("tcp/127.0.0.1:{}", mocap_tests::unused_port());
     let _bridge = Proc::start(
         "sou-bridge",
-        &["--rig", rig, "--port", &glob, "--rescan", "0.2", "--connect", &loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"],
+        &["--rig", rig, "--port", &glob, "--rescan", "0.2", "--connect", &loc, "--listen", &bridge_ep, "--no-multicast-scouting"],
         d,
     );
     let st_key = keys::bridge_status(rig);
@@ -51,6 +52,14 @@ async fn v3_units_with_faults_through_the_bridge() {
     // shed a put while this machine starves the link's writer (then the first of a frame's two
     // puts); a recorder takes such samples from the bridge's history, and so does this test. The
     // bridge's record must pair up exactly, and the network may have lost only a few.
+    // The fill asks over a link of its own, as a recorder that reconnects would: in one loaded
+    // fresh-clone rehearsal the live link delivered no raw sample of either unit's last 85 ms
+    // (the fused ones came) and the history query on that same link got no answer.
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"{bridge_ep}\"]")).unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let filler = zenoh::open(c).await.expect("a client session to the bridge");
     let mut sous = sou_got.lock().unwrap().clone();
     let mut raws = raw_got.lock().unwrap().clone();
     let live = sous.len() + raws.len();
@@ -64,11 +73,11 @@ async fn v3_units_with_faults_through_the_bridge() {
         let want_raw: BTreeSet<u64> = have_sou.difference(&have_raw).copied().collect();
         let want_sou: BTreeSet<u64> = have_raw.difference(&have_sou).copied().collect();
         if let (Some(&a), Some(&b)) = (want_raw.first(), want_raw.last()) {
-            let got = history::<RawSample>(&session, &keys::bridge_raw_history(rig, sou), epoch, a, b).await;
+            let got = history::<RawSample>(&filler, &keys::bridge_raw_history(rig, sou), epoch, a, b).await;
             raws.extend(got.into_iter().filter(|r| want_raw.contains(&r.seq)));
         }
         if let (Some(&a), Some(&b)) = (want_sou.first(), want_sou.last()) {
-            let got = history::<SouSample>(&session, &keys::bridge_history(rig, sou), epoch, a, b).await;
+            let got = history::<SouSample>(&filler, &keys::bridge_history(rig, sou), epoch, a, b).await;
             sous.extend(got.into_iter().filter(|s| want_sou.contains(&s.seq)));
         }
     }
@@ -80,7 +89,7 @@ async fn v3_units_with_faults_through_the_bridge() {
     assert_eq!(sou_seqs, raw_seqs, "one raw sample per fused sample, same seq ({recovered} taken from the bridge's history)");
     assert!(recovered * 20 <= live, "{recovered} of {live} samples only in the bridge's history: published samples went missing");
     if recovered > 0 {
-        println!("{recovered} samples the network dropped taken from the bridge's history");
+        println!("{recovered} samples the live link did not deliver taken from the bridge's history (over a second link)");
     }
     let mut matched = 0;
     let (mut errs, mut dts) = (Vec::new(), Vec::new());
