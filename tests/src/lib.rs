@@ -179,6 +179,15 @@ pub async fn loopback_session() -> (zenoh::Session, String) {
     (s, loc)
 }
 
+/// A Zenoh client's configuration that connects to `endpoint` only (multicast scouting off).
+pub fn client_config(endpoint: &str) -> zenoh::Config {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]")).unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c
+}
+
 /// Collects every payload of type `T` published on `key`, in arrival order (undecodable ones are
 /// dropped; compare counts to catch them).
 pub async fn collect<T: mocap_wire::Payload + Send + 'static>(

@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
 
-use mocap_tests::{eventually, loopback_session, query_json, root_test_unavailable, sh, NetPair, Proc};
+use mocap_tests::{client_config, eventually, loopback_session, query_json, root_test_unavailable, sh, NetPair, Proc};
 use mocap_wire::keys;
 
 fn ctl(args: &[&str], d: &Path) -> (bool, serde_json::Value) {
@@ -422,24 +422,35 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
     // reading an open port) fails.
     let OverLink { bridge, rec, sim, .. } = link;
     let (_, report) = sim.interrupt(Duration::from_secs(15));
-    let reports: Vec<serde_json::Value> =
-        serde_json::from_str(report.trim()).unwrap_or_else(|e| panic!("sou-sim's report: {e}: {report}"));
-    for u in sous {
-        let sou = u["sou"].as_str().unwrap();
-        let r = reports.iter().find(|r| r["sou"] == sou).unwrap_or_else(|| panic!("no sou-sim report for {sou}: {report}"));
-        // Each gap the bridge saw in the unit's counter holds at least one frame the unit dropped.
-        let gaps = u["device_seq_gaps"].as_u64().unwrap();
-        let (dropped, late) = (r["dropped"].as_u64().unwrap(), r["late"].as_u64().unwrap());
-        let (unheard, runs) = (r["unheard"].as_u64().unwrap(), r["unheard_runs"].as_u64().unwrap());
-        assert!(
-            gaps <= late + runs,
-            "{sou}: the bridge saw {gaps} gaps in the unit's frames; the simulator dropped {dropped}, {late} of them late, {unheard} before the port was open ({runs} stretches): frames lost between the unit and the bridge: {u}"
-        );
-        println!("{sou}: the simulator dropped {dropped} frames ({late} late, starved; {unheard} before the bridge opened the port); the bridge saw {gaps} gaps");
-    }
+    let lost = lost_between_units_and_bridge(sous, &report);
+    assert!(lost.is_empty(), "frames lost between the units and the bridge: {lost:?}");
     let (ok, _) = bridge.interrupt(Duration::from_secs(15));
     assert!(ok, "bridge did not stop cleanly");
     drop(rec);
+}
+
+/// The units (of a bridge status's `sous`) whose frames went missing between unit and bridge,
+/// described, with sou-sim's `report`: each gap the bridge saw in a unit's counter holds at least
+/// one frame the unit dropped, and only the drops the simulator explains are excused (see the test
+/// above: `late` on a starved machine, one gap per `unheard_runs` stretch before a port's open).
+fn lost_between_units_and_bridge(sous: &[serde_json::Value], report: &str) -> Vec<String> {
+    let reports: Vec<serde_json::Value> =
+        serde_json::from_str(report.trim()).unwrap_or_else(|e| panic!("sou-sim's report: {e}: {report}"));
+    let mut lost = Vec::new();
+    for u in sous {
+        let sou = u["sou"].as_str().unwrap();
+        let r = reports.iter().find(|r| r["sou"] == sou).unwrap_or_else(|| panic!("no sou-sim report for {sou}: {report}"));
+        let gaps = u["device_seq_gaps"].as_u64().unwrap();
+        let (dropped, late) = (r["dropped"].as_u64().unwrap(), r["late"].as_u64().unwrap());
+        let (unheard, runs) = (r["unheard"].as_u64().unwrap(), r["unheard_runs"].as_u64().unwrap());
+        println!("{sou}: the simulator dropped {dropped} frames ({late} late, starved; {unheard} before the bridge opened the port); the bridge saw {gaps} gaps");
+        if gaps > late + runs {
+            lost.push(format!(
+                "{sou}: the bridge saw {gaps} gaps in the unit's frames; the simulator dropped {dropped}, {late} of them late, {unheard} before the port was open ({runs} stretches): {u}"
+            ));
+        }
+    }
+    lost
 }
 
 /// Drops, while it lives, every packet a loopback TCP port sends (nftables, in this namespace): the
@@ -471,11 +482,7 @@ impl Drop for MuteLoopbackPort {
 /// stopped the ports there for 5 s, longer than a pty's 1.7 s of buffered frames.)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn history_queries_over_a_stalled_link_never_stall_a_port() {
-    if let Some(why) = root_test_unavailable(&["nft"]) {
-        println!("SKIPPED history_queries_over_a_stalled_link_never_stall_a_port: {why}");
-        return;
-    }
-    queries_over_a_stalled_link(false).await;
+    queries_over_a_stalled_link("history_queries_over_a_stalled_link_never_stall_a_port", false).await;
 }
 
 /// The same with zenoh-ext's caches queried instead (`<key>/@adv/**`, as a recorder's recovery
@@ -483,18 +490,19 @@ async fn history_queries_over_a_stalled_link_never_stall_a_port() {
 /// so a port could stall behind its replies; this is where it would show.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cache_queries_over_a_stalled_link_never_stall_a_port() {
-    if let Some(why) = root_test_unavailable(&["nft"]) {
-        println!("SKIPPED cache_queries_over_a_stalled_link_never_stall_a_port: {why}");
-        return;
-    }
-    queries_over_a_stalled_link(true).await;
+    queries_over_a_stalled_link("cache_queries_over_a_stalled_link_never_stall_a_port", true).await;
 }
 
 /// 6 v3 units at full rate into a bridge; a client of it, subscribed to every stream, keeps asking
 /// for whole pages of every stream's history (or, with `cache`, zenoh-ext's whole cache) while the
 /// bridge's packets to it are dropped for 8 s; then no frame may be missing between unit and bridge.
-async fn queries_over_a_stalled_link(cache: bool) {
+/// Skips, saying so under the test's `name`, without root or nft.
+async fn queries_over_a_stalled_link(name: &str, cache: bool) {
     use zenoh::query::{ConsolidationMode, ReplyKeyExpr};
+    if let Some(why) = root_test_unavailable(&["nft"]) {
+        println!("SKIPPED {name}: {why}");
+        return;
+    }
     let _one_at_a_time = crate::full_rate().await;
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
@@ -509,14 +517,7 @@ async fn queries_over_a_stalled_link(cache: bool) {
         &["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--listen", &ep, "--no-multicast-scouting", "--rescan", "0.2"],
         d,
     );
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", "\"client\"").unwrap();
-    c.insert_json5("connect/endpoints", &format!("[\"{ep}\"]")).unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-    let s = eventually(Duration::from_secs(20), || {
-        let c = c.clone();
-        async move { zenoh::open(c).await.ok() }
-    })
+    let s = eventually(Duration::from_secs(20), || async { zenoh::open(client_config(&ep)).await.ok() })
     .await
     .expect("a client session to the bridge");
     // Every stream, so the link carries the bridge's full load, as a recorder's does.
@@ -556,7 +557,7 @@ async fn queries_over_a_stalled_link(cache: bool) {
     tokio::time::sleep(Duration::from_secs(6)).await;
     // Positive control: what was asked for during the stall answers in full over a new link (the
     // bridge may have closed the stalled one, which this client learns of only at its lease's end).
-    let s = zenoh::open(c.clone()).await.expect("a second client session to the bridge");
+    let s = zenoh::open(client_config(&ep)).await.expect("a second client session to the bridge");
     let control = match cache {
         false => format!("{}?epoch={epoch};from=0;to=100000000", keys::bridge_history(rig, &sous[0])),
         true => format!("{}/@adv/**", keys::sou(rig, &sous[0])),
@@ -573,20 +574,7 @@ async fn queries_over_a_stalled_link(cache: bool) {
     assert!(ok, "sou-watch --status: {text}");
     let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("status JSON: {e}: {text}"));
     let (_, report) = sim.interrupt(Duration::from_secs(15));
-    let reports: Vec<serde_json::Value> =
-        serde_json::from_str(report.trim()).unwrap_or_else(|e| panic!("sou-sim's report: {e}: {report}"));
-    let mut lost = Vec::new();
-    for u in st["sous"].as_array().unwrap() {
-        let sou = u["sou"].as_str().unwrap();
-        let r = reports.iter().find(|r| r["sou"] == sou).unwrap_or_else(|| panic!("no sou-sim report for {sou}: {report}"));
-        let gaps = u["device_seq_gaps"].as_u64().unwrap();
-        let (dropped, late, runs) = (r["dropped"].as_u64().unwrap(), r["late"].as_u64().unwrap(), r["unheard_runs"].as_u64().unwrap());
-        println!("{sou}: the simulator dropped {dropped} frames ({late} late, starved); the bridge saw {gaps} gaps");
-        // As in the stalled-link test above: gaps a starved simulator or a late open explain.
-        if gaps > late + runs {
-            lost.push(format!("{sou}: {gaps} gaps, {dropped} frames dropped at the unit ({late} late)"));
-        }
-    }
+    let lost = lost_between_units_and_bridge(st["sous"].as_array().unwrap(), &report);
     println!("muted link: the bridge logged {rate:.0} frames/s");
     assert!(lost.is_empty(), "frames lost between the units and the bridge while a querier's link stalled: {lost:?}");
     assert!(rate > 0.93 * 1200.0, "the bridge logged {rate:.0} frames/s while a querier's link stalled, the units send 1,200/s");

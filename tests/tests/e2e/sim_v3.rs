@@ -7,7 +7,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
 use mocap_body::rotation::from_wxyz;
-use mocap_tests::{collect, eventually, history, loopback_session, query_json, Proc};
+use mocap_tests::{client_config, collect, eventually, history, loopback_session, query_json, Proc};
 use mocap_wire::{keys, Orientation, RawSample, SouSample};
 use sou_bridge::sim::v3::parse_truth_line;
 
@@ -55,11 +55,7 @@ async fn v3_units_with_faults_through_the_bridge() {
     // The fill asks over a link of its own, as a recorder that reconnects would: in one loaded
     // fresh-clone rehearsal the live link delivered no raw sample of either unit's last 85 ms
     // (the fused ones came) and the history query on that same link got no answer.
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", "\"client\"").unwrap();
-    c.insert_json5("connect/endpoints", &format!("[\"{bridge_ep}\"]")).unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-    let filler = zenoh::open(c).await.expect("a client session to the bridge");
+    let filler = zenoh::open(client_config(&bridge_ep)).await.expect("a client session to the bridge");
     let mut sous = sou_got.lock().unwrap().clone();
     let mut raws = raw_got.lock().unwrap().clone();
     let live = sous.len() + raws.len();
