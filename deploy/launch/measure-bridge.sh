@@ -1,24 +1,27 @@
 #!/usr/bin/env bash
 # Measures sou-bridge's CPU and memory with simulated SOUs (a proxy for the Pi; see deploy/pi.md).
 #
-#   deploy/launch/measure-bridge.sh [--bin DIR] [--seconds 30] [--rate 26] [--format v1|v2|v3] [--record] COUNT...
+#   deploy/launch/measure-bridge.sh [--bin DIR] [--seconds 30] [--warm 5] [--rate 26] [--format v1|v2|v3] [--record] COUNT...
 #
 # For each COUNT: sou-sim --count COUNT --rate RATE --format FORMAT, sou-bridge on its ptys with a
-# local log and one subscriber (sou-watch) on loopback; after 5 s of warm-up, samples
+# local log and one subscriber (sou-watch) on loopback; after WARM seconds (default 5), samples
 # /proc/<bridge>/stat (utime+stime) and /proc/<bridge>/status (VmRSS, VmHWM) over SECONDS and prints
 # one line per COUNT:
 #   sous rate cpu_percent_of_one_core rss_kib_end rss_kib_peak lines_per_s
 # --format v3: raw-mode units (two sensors each, fused by VQF on the bridge; the ports read at
 # 500000 baud as real raw-mode units are); --rate then defaults to 200.
+# --warm 330: measure once the history queryable is full (its default 300 s): the bridge's memory
+# grows until then (RSS after 35 s is not the RSS of a bridge that runs all day).
 # --record: a recorder (mocap-record run) records the rig as well, so every stream, raw frames
 # included, goes over the network (the bridge's load while a session is recorded).
 set -euo pipefail
 repo="$(cd "$(dirname "$0")/../.." && pwd)"
-bin="$repo/target/release"; seconds=30; rate=; format=v1; record=; counts=()
+bin="$repo/target/release"; seconds=30; warm=5; rate=; format=v1; record=; counts=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --bin) bin="$2"; shift 2 ;;
     --seconds) seconds="$2"; shift 2 ;;
+    --warm) warm="$2"; shift 2 ;;
     --rate) rate="$2"; shift 2 ;;
     --format) format="$2"; shift 2 ;;
     --record) record=1; shift ;;
@@ -45,14 +48,14 @@ for n in "${counts[@]}"; do
     --listen "tcp/127.0.0.1:$port" --no-multicast-scouting 2> "$d/bridge.log" & br=$!
   sleep 1
   "$bin/sou-watch" --rig measure --connect "tcp/127.0.0.1:$port" --no-multicast-scouting \
-    --mode client --duration $((seconds + 10)) > "$d/watch.json" 2> "$d/watch.log" & w=$!
+    --mode client --duration $((warm + seconds + 5)) > "$d/watch.json" 2> "$d/watch.log" & w=$!
   pids=("$w" "$br" "$sim")
   if [ -n "$record" ]; then
     "$bin/mocap-record" run --rig measure --name measure --out "$d/sessions" --connect "tcp/127.0.0.1:$port" \
       --no-multicast-scouting --mode client > "$d/rec.log" 2>&1 & rec=$!
     pids+=("$rec")
   fi
-  sleep 5
+  sleep "$warm"
   t0=$(awk '{print $14+$15}' "/proc/$br/stat"); l0=$(wc -l < "$d/table4.log"); s0=$(date +%s.%N)
   sleep "$seconds"
   t1=$(awk '{print $14+$15}' "/proc/$br/stat"); l1=$(wc -l < "$d/table4.log"); s1=$(date +%s.%N)
