@@ -73,9 +73,10 @@ pub fn from_orientation(o: &mocap_wire::Orientation) -> Option<Rot> {
 /// Unix ms (`t_us / 1000`), SOU, and the two nodes as SOU-convention Euler angles with two decimals
 /// (a v1 reading as it was printed; `nan,nan,nan` for a missing sensor, which strict readers drop).
 pub fn table4_row(t_us: u64, sou: &str, nodes: &[Option<mocap_wire::Orientation>; 2]) -> String {
-    use std::fmt::Write;
     let mut row = String::with_capacity(80);
-    let _ = write!(row, "{},{}", t_us / 1000, sou);
+    push_u64(&mut row, t_us / 1000);
+    row.push(',');
+    row.push_str(sou);
     for n in nodes {
         let e = match n {
             Some(mocap_wire::Orientation::SouEuler { yaw, pitch, roll }) => Some(EulerZyx { yaw: *yaw, pitch: *pitch, roll: *roll }),
@@ -93,6 +94,24 @@ pub fn table4_row(t_us: u64, sou: &str, nodes: &[Option<mocap_wire::Orientation>
         }
     }
     row
+}
+
+/// Appends `n` in decimal, as `format!("{n}")` writes it, without the formatting machinery (which
+/// was 3 % of the bridge's CPU in the safety log's rows).
+pub fn push_u64(out: &mut String, mut n: u64) {
+    let mut digits = [0u8; 20];
+    let mut i = digits.len();
+    loop {
+        i -= 1;
+        digits[i] = b'0' + (n % 10) as u8;
+        n /= 10;
+        if n == 0 {
+            break;
+        }
+    }
+    for &d in &digits[i..] {
+        out.push(d as char);
+    }
 }
 
 /// Appends `x` exactly as `format!("{x:.2}")` writes it (the bridge's log writes 7,200 of these a
@@ -114,7 +133,8 @@ pub fn push_2_decimals(out: &mut String, x: f64) {
     if x.is_sign_negative() {
         out.push('-');
     }
-    let _ = write!(out, "{}.", r / 100);
+    push_u64(out, r / 100);
+    out.push('.');
     let c = (r % 100) as u8;
     out.push((b'0' + c / 10) as char);
     out.push((b'0' + c % 10) as char);
@@ -181,6 +201,15 @@ mod tests {
         fn two_decimals_match_the_formatter(x in -1e7f64..1e7, y in -720.0f64..720.0, bits in any::<u64>(), k in -100_000i64..100_000) {
             for v in [x, y, f64::from_bits(bits), k as f64 / 1000.0, k as f64 / 100.0 + 0.005] {
                 prop_assert_eq!(two_decimals(v), format!("{v:.2}"), "{:e}", v);
+            }
+        }
+
+        #[test]
+        fn integers_match_the_formatter(n in any::<u64>(), small in 0u64..1000) {
+            for v in [n, small, n >> 20, u64::MAX, 0] {
+                let mut s = String::from("x");
+                push_u64(&mut s, v);
+                prop_assert_eq!(s, format!("x{v}"));
             }
         }
     }
