@@ -38,6 +38,39 @@ use crate::serve::PortTable;
 /// The Zenoh version this build is pinned to (Cargo.toml: `zenoh = "=1.10.2"`).
 pub const ZENOH_VERSION: &str = "1.10.2";
 
+/// How long a Zenoh `Block` message (a reply to a query, a declaration) may wait for room on a
+/// stalled link before Zenoh closes that link, unless configured otherwise (Zenoh's own default
+/// is 5 s). zenoh-ext sends a cache's whole answer inside the cache's lock and every put on that
+/// stream takes the lock, and a reply carries its query's `Block`: the port task putting waits
+/// as long as the reply does, and a unit's frames are lost once its port's buffer is full (a pty
+/// holds 1.7 s of raw-mode frames). With 5 s, a recovery query from a querier that stopped reading
+/// cost every unit 630–670 frames (`recorder::cache_queries_over_a_stalled_link_never_stall_a_port`).
+pub const STALLED_LINK_WAIT: Duration = Duration::from_millis(500);
+
+/// The Zenoh key of that wait, in microseconds.
+const WAIT_BEFORE_CLOSE: &str = "transport/link/tx/queue/congestion_control/block/wait_before_close";
+
+/// Zenoh's default for it (µs).
+const ZENOH_WAIT_BEFORE_CLOSE_US: u64 = 5_000_000;
+
+/// Sets the bridge's bound on how long a `Block` message waits on a stalled link: `wait` if given
+/// (`--stalled-link-ms`), else [`STALLED_LINK_WAIT`] unless the configuration (a `--config` file)
+/// already sets a value of its own.
+pub fn bound_stalled_link_wait(config: &mut zenoh::Config, wait: Option<Duration>) -> anyhow::Result<()> {
+    let current: Option<u64> = config.get_json(WAIT_BEFORE_CLOSE).ok().and_then(|v| v.trim().parse().ok());
+    let us = match wait {
+        Some(w) => w.as_micros() as u64,
+        None if current.is_some_and(|c| c != ZENOH_WAIT_BEFORE_CLOSE_US) => {
+            tracing::info!("Zenoh {WAIT_BEFORE_CLOSE} = {} µs, from the config file", current.unwrap_or_default());
+            return Ok(());
+        }
+        None => STALLED_LINK_WAIT.as_micros() as u64,
+    };
+    config
+        .insert_json5(WAIT_BEFORE_CLOSE, &us.to_string())
+        .map_err(|e| anyhow::anyhow!("Zenoh option {WAIT_BEFORE_CLOSE} = {us}: {e}"))
+}
+
 /// The default port globs: USB serial adapters (CH340/FTDI) and CDC-ACM boards.
 pub const DEFAULT_PORTS: [&str; 2] = ["/dev/ttyUSB*", "/dev/ttyACM*"];
 
@@ -132,8 +165,9 @@ pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: Cancel
     let ports: PortTable = Default::default();
     let tasks = tokio_util::task::TaskTracker::new();
     // Queries are answered on threads of their own, never on the port tasks': a reply waits for
-    // room on its querier's link (serve.rs), for up to Zenoh's `wait_before_close` (5 s) when that
-    // link stalls, and a port task behind it on the same thread would stop reading its unit.
+    // room on its querier's link (serve.rs), for up to Zenoh's `wait_before_close` (the bridge's
+    // `STALLED_LINK_WAIT`) when that link stalls, and a port task behind it on the same thread
+    // would stop reading its unit.
     let serving = ServeRuntime::new()?;
     let on = serving.handle();
     tasks.spawn_on(serve::serve_status(session.clone(), hub.clone(), shutdown.clone()), &on);
@@ -201,8 +235,9 @@ pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: Cancel
 
 /// The runtime the bridge's queryables are served on (two threads, `sou-serve`), apart from the
 /// port tasks'; shut down without waiting when the bridge stops (its tasks have ended by then).
-/// The price of two threads: while replies to a querier on a stalled link wait (up to 5 s, then
-/// Zenoh closes that link), a query from elsewhere may wait as long for its answer.
+/// The price of two threads: while replies to a querier on a stalled link wait (up to
+/// `STALLED_LINK_WAIT`, then Zenoh closes that link), a query from elsewhere may wait as long for
+/// its answer.
 struct ServeRuntime {
     rt: Option<tokio::runtime::Runtime>,
     handle: tokio::runtime::Handle,
@@ -259,6 +294,22 @@ fn expand(patterns: &[(String, Option<u32>)]) -> Vec<(PathBuf, Origin, Option<u3
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_stalled_link_is_closed_after_half_a_second_unless_configured() {
+        let wait = |c: &zenoh::Config| c.get_json(WAIT_BEFORE_CLOSE).unwrap().trim().parse::<u64>().unwrap();
+        let mut c = zenoh::Config::default();
+        assert_eq!(wait(&c), ZENOH_WAIT_BEFORE_CLOSE_US, "Zenoh's own default changed: revisit STALLED_LINK_WAIT");
+        bound_stalled_link_wait(&mut c, None).unwrap();
+        assert_eq!(wait(&c), 500_000);
+        // A config file's own value stays; the flag overrides it.
+        let mut c = zenoh::Config::default();
+        c.insert_json5(WAIT_BEFORE_CLOSE, "2000000").unwrap();
+        bound_stalled_link_wait(&mut c, None).unwrap();
+        assert_eq!(wait(&c), 2_000_000);
+        bound_stalled_link_wait(&mut c, Some(Duration::from_millis(250))).unwrap();
+        assert_eq!(wait(&c), 250_000);
+    }
 
     #[test]
     fn ports_carry_their_own_baud_rate() {

@@ -45,6 +45,13 @@ struct Cli {
     /// Seconds without a valid line before an SOU's liveliness token is dropped.
     #[arg(long, default_value_t = 3.0)]
     silence: f64,
+    /// Milliseconds a reply or declaration may wait for room on a stalled link before Zenoh
+    /// closes that link (its `wait_before_close`; Zenoh's own default is 5000). A cache reply
+    /// waits holding the cache's lock, which every put on that stream takes, so this bounds how
+    /// long a stalled querier can hold up a port (a pty buffers 1.7 s of raw-mode frames).
+    /// Default 500, unless the --config file sets its own.
+    #[arg(long, value_name = "MS", value_parser = clap::value_parser!(u64).range(1..=60_000))]
+    stalled_link_ms: Option<u64>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -76,7 +83,8 @@ async fn real_main() -> anyhow::Result<()> {
     config.rescan = secs("rescan", cli.rescan)?.max(Duration::from_millis(50));
     config.silence = secs("silence", cli.silence)?;
     let shutdown = mocap_node::shutdown_token()?;
-    let session = cli.zenoh.open_until(&shutdown).await?;
+    let wait = cli.stalled_link_ms.map(Duration::from_millis);
+    let session = cli.zenoh.open_adjusted_until(&shutdown, |c| sou_bridge::bound_stalled_link_wait(c, wait)).await?;
     let result = sou_bridge::run(config, session.clone(), shutdown).await;
     let _ = session.close().await;
     result

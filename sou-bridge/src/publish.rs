@@ -8,7 +8,7 @@
 //! `CongestionControl::Drop`, so a put waits at most Zenoh's `wait_before_drop` (1 ms by default)
 //! for room in a backed-up queue and then drops (FACTS.md: with `Block` a put can stall its caller
 //! for seconds), so a put alone never stalls the bridge on a stalled link (tested at full raw rate
-//! through one: `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units`; but see the
+//! through one: `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units`; and see the
 //! cache's lock, below). A dropped
 //! sample is still in the cache and in the hub's history, and the end-to-end sequence numbers
 //! reveal the gap.
@@ -18,34 +18,34 @@
 //! What a put can still wait for: zenoh-ext answers a recovery query from inside its cache's read
 //! lock, and a put must take the write lock. A reply travels with its *query's* QoS (zenoh
 //! 1.10.2's router sets it, `route_send_response`), and zenoh-ext's AdvancedSubscriber queries with
-//! the default, `Block`: on a stalled link each reply may wait up to Zenoh's `wait_before_close`
-//! (5 s) for room, holding the lock, and a put on that SOU's stream waits behind it. The cache's
-//! own `RepliesConfig` congestion control never reaches a remote querier (an earlier stop set it
-//! to `Drop` believing otherwise; it changed nothing, and `gdb` on a bridge found a cache reply
-//! waiting in a link's queue all the same). So, by zenoh-ext's code, a port task, and the worker
-//! thread it runs on, could stall behind such a reply for as long as the querier's link takes; the
-//! unit's frames wait in the port's buffer meanwhile (a pty holds about 1.7 s of v3 frames, a USB
-//! adapter's tty several seconds) and beyond it would be lost at the unit. **Not reproduced**:
-//! `recorder::cache_queries_over_a_stalled_link_never_stall_a_port` asks for whole caches over a
-//! link stalled one way and lost no frame (three runs, one with the bridge before the change
-//! below), while the same cache answers 3,263–3,298 replies over a healthy link; not fixed
-//! either, should it show.
+//! the default, `Block`: on a stalled link each reply waits for room, holding the lock, and a put
+//! on that SOU's stream waits behind it, and with it the worker thread its port task runs on. The
+//! cache's own `RepliesConfig` congestion control never reaches a remote querier (an earlier stop
+//! set it to `Drop` believing otherwise; it changed nothing). The wait ends when Zenoh gives up on
+//! the link: after its `wait_before_close`, 5 s by default, longer than the 1.7 s of frames a pty
+//! holds; the bridge sets 500 ms (`STALLED_LINK_WAIT`, lib.rs; `--stalled-link-ms`). Measured with
+//! `recorder::cache_queries_over_a_stalled_link_never_stall_a_port`, whose querier stops reading
+//! while its queries keep arriving: with 5 s every one of 6 units lost 631–668 frames; with 500 ms,
+//! none. (An earlier version of that test dropped the bridge's packets to the querier instead, and
+//! found nothing: the querier's TCP, hearing no acknowledgement, sent no query after its first
+//! window, and the bridge's 4 MB socket buffer held every reply to those.)
 //! The same wait did show for the bridge's own queryables: their replies (history pages of 1,000,
 //! `Block` from the query) ran on the port tasks' threads, and a stalled querier stopped every
-//! port for up to 5 s (`recorder::history_queries_over_a_stalled_link_never_stall_a_port`:
-//! 288–360 frames lost at each of 6 units, two runs). They now reply on threads of their own
-//! (lib.rs): 0 lost.
+//! port (`recorder::history_queries_over_a_stalled_link_never_stall_a_port`: 630–670 frames lost at
+//! each of 6 units). They now reply on threads of their own (lib.rs): 0 lost.
 //!
 //! Tried and rejected: running the port tasks on Zenoh's own TX runtime, so that a put schedules
 //! Zenoh's writer on the same thread instead of waking a writer thread (measured on 2026-12-17:
 //! bridge CPU at 12 sensors × 200 Hz down by a sixth, medians of four interleaved pairs 15.96 →
 //! 13.39 %; `futex` calls per frame 1.6 → 0.002). It deadlocks for the reason above: a cache reply
 //! waits, holding the lock, for room in a queue that only the TX thread empties, while that thread
-//! waits in a put for the lock, up to 5 s a reply (`gdb` shows exactly those two waits;
+//! waits in a put for the lock, up to `wait_before_close` a reply (`gdb` shows exactly those two waits;
 //! `secure::roles_hold_for_every_identity` fails on the status queries after a cache query, and
 //! `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units` loses 4,867 frames). With two
 //! TX threads (`ZENOH_RUNTIME='(tx: (worker_threads: 2))'`) the secure test passed once, but most
-//! of the saving went too (medians 10.1 → 9.4 %, within the noise).
+//! of the saving went too (medians 10.1 → 9.4 %, within the noise). The 500 ms bound on the wait
+//! does not rescue it: there the queue waited on is a healthy link's, stuck only because its
+//! writer is the thread waiting, and each such wait would close a healthy link.
 //!
 //! Publishers live as long as the bridge: a unit unplugged and plugged back, on any port, goes on
 //! with the same publisher and cache.

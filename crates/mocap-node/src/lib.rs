@@ -79,8 +79,21 @@ impl ZenohArgs {
     /// Opens the Zenoh session unless `shutdown` comes first (a client config may retry its
     /// router for ever; a signal must still stop the node).
     pub async fn open_until(&self, shutdown: &CancellationToken) -> anyhow::Result<zenoh::Session> {
+        self.open_adjusted_until(shutdown, |_| Ok(())).await
+    }
+
+    /// [`ZenohArgs::open_until`] with the configuration adjusted by the node first (a node's own
+    /// defaults for Zenoh settings, applied after the file and the flags).
+    pub async fn open_adjusted_until(
+        &self,
+        shutdown: &CancellationToken,
+        adjust: impl FnOnce(&mut zenoh::Config) -> anyhow::Result<()>,
+    ) -> anyhow::Result<zenoh::Session> {
+        let mut config = self.to_config()?;
+        adjust(&mut config)?;
+        let open = zenoh::open(config);
         tokio::select! {
-            s = self.open() => s,
+            s = open => s.map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}")),
             _ = shutdown.cancelled() => anyhow::bail!("stopped before the Zenoh session opened"),
         }
     }

@@ -453,56 +453,39 @@ fn lost_between_units_and_bridge(sous: &[serde_json::Value], report: &str) -> Ve
     lost
 }
 
-/// Drops, while it lives, every packet a loopback TCP port sends (nftables, in this namespace): the
-/// peers of a listener on it stop hearing it, while what they send still reaches it.
-struct MuteLoopbackPort(String);
-
-impl MuteLoopbackPort {
-    fn new(port: u16) -> Self {
-        let table = format!("mocapmute{port}");
-        let _ = std::process::Command::new("nft").args(["delete", "table", "inet", &table]).output();
-        sh(&["nft", "add", "table", "inet", &table]);
-        sh(&["nft", &format!("add chain inet {table} out {{ type filter hook output priority 0 ; }}")]);
-        sh(&["nft", &format!("add rule inet {table} out oifname lo tcp sport {port} drop")]);
-        MuteLoopbackPort(table)
-    }
-}
-
-impl Drop for MuteLoopbackPort {
-    fn drop(&mut self) {
-        let _ = std::process::Command::new("nft").args(["delete", "table", "inet", &self.0]).output();
-    }
-}
-
-/// History queries from a peer whose link has stalled one way (the bridge's packets to it dropped,
-/// its queries still arriving): each page's replies fill the link's queue and then wait, up to
-/// Zenoh's `wait_before_close` (5 s) a reply (a reply carries its query's `Block`). The bridge
-/// answers queries on threads of its own, so its ports are read on throughout: 6 v3 units at their
-/// full rate lose no frame between unit and bridge. (On the port tasks' threads, each such wait
-/// stopped the ports there for 5 s, longer than a pty's 1.7 s of buffered frames.)
+/// History queries from a querier that has stopped reading its link (its Zenoh receive thread
+/// frozen, its socket's buffer small), while its queries still arrive: each page's replies fill the
+/// bridge's side of the link and then wait, up to Zenoh's `wait_before_close` a reply (a reply
+/// carries its query's `Block`). The bridge answers queries on threads of its own, so its ports are
+/// read on throughout: 6 v3 units at their full rate lose no frame between unit and bridge. (On the
+/// port tasks' threads, each such wait stopped the ports there for seconds, longer than a pty's
+/// 1.7 s of buffered frames.)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn history_queries_over_a_stalled_link_never_stall_a_port() {
-    queries_over_a_stalled_link("history_queries_over_a_stalled_link_never_stall_a_port", false).await;
+    queries_over_a_stalled_link(false).await;
 }
 
 /// The same with zenoh-ext's caches queried instead (`<key>/@adv/**`, as a recorder's recovery
-/// does). A cache answers holding a lock every put of its stream needs (sou-bridge/src/publish.rs),
-/// so a port could stall behind its replies; this is where it would show.
+/// asks): zenoh-ext sends a cache's whole answer inside the cache's lock, and every put on that
+/// stream takes the lock, so a reply waiting on the stalled link holds up the port that puts.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cache_queries_over_a_stalled_link_never_stall_a_port() {
-    queries_over_a_stalled_link("cache_queries_over_a_stalled_link_never_stall_a_port", true).await;
+    queries_over_a_stalled_link(true).await;
 }
 
 /// 6 v3 units at full rate into a bridge; a client of it, subscribed to every stream, keeps asking
-/// for whole pages of every stream's history (or, with `cache`, zenoh-ext's whole cache) while the
-/// bridge's packets to it are dropped for 8 s; then no frame may be missing between unit and bridge.
-/// Skips, saying so under the test's `name`, without root or nft.
-async fn queries_over_a_stalled_link(name: &str, cache: bool) {
+/// for whole pages of every stream's history (or, with `cache`, zenoh-ext's whole cache) while it
+/// reads nothing for 8 s; then no frame may be missing between unit and bridge.
+///
+/// Why a querier that stops reading, and not one whose link drops the bridge's packets (nftables,
+/// an earlier version): with the bridge's packets dropped, its TCP acknowledgements are dropped
+/// too, so the querier's TCP stops sending after its first window and no later query arrives
+/// (`ss` showed the bridge receiving 416 bytes in 8 s), while the bridge's 4 MB socket buffer held
+/// every reply to those few: the cache variant tested nothing. A querier that does not read keeps
+/// sending (its acknowledgements flow) and its replies back up into the bridge's queue.
+async fn queries_over_a_stalled_link(cache: bool) {
+    use std::sync::atomic::{AtomicBool, Ordering};
     use zenoh::query::{ConsolidationMode, ReplyKeyExpr};
-    if let Some(why) = root_test_unavailable(&["nft"]) {
-        println!("SKIPPED {name}: {why}");
-        return;
-    }
     let _one_at_a_time = crate::full_rate().await;
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
@@ -517,11 +500,25 @@ async fn queries_over_a_stalled_link(name: &str, cache: bool) {
         &["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--listen", &ep, "--no-multicast-scouting", "--rescan", "0.2"],
         d,
     );
-    let s = eventually(Duration::from_secs(20), || async { zenoh::open(client_config(&ep)).await.ok() })
-    .await
-    .expect("a client session to the bridge");
-    // Every stream, so the link carries the bridge's full load, as a recorder's does.
-    let _all = s.declare_subscriber(format!("mocap/{rig}/**")).callback(|_| {}).await.unwrap();
+    // A small receive buffer (no autotuning): the bridge's replies back up after 64 KB, not 32 MB.
+    let mut config = client_config(&ep);
+    config.insert_json5("transport/link/tcp/so_rcvbuf", "65536").unwrap();
+    let s = eventually(Duration::from_secs(20), || async { zenoh::open(config.clone()).await.ok() })
+        .await
+        .expect("a client session to the bridge");
+    // Every stream, so the link carries the bridge's full load, as a recorder's does. While
+    // `frozen`, the callback holds the thread that reads this link: the client reads nothing more.
+    let frozen = std::sync::Arc::new(AtomicBool::new(false));
+    let f = frozen.clone();
+    let _all = s
+        .declare_subscriber(format!("mocap/{rig}/**"))
+        .callback(move |_| {
+            while f.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        })
+        .await
+        .unwrap();
     let status = eventually(Duration::from_secs(20), || {
         let s = s.clone();
         async move { query_json(&s, &keys::bridge_status(rig), None).await.filter(|v| v["sous"].as_array().is_some_and(|a| a.len() == 6)) }
@@ -533,30 +530,31 @@ async fn queries_over_a_stalled_link(name: &str, cache: bool) {
     tokio::time::sleep(Duration::from_secs(2)).await;
     let lines = || std::fs::read_to_string(&log).map(|t| t.lines().count()).unwrap_or(0);
     let (l0, t0) = (lines(), std::time::Instant::now());
-    {
-        let _mute = MuteLoopbackPort::new(port);
-        // Shorter than Zenoh's 10 s lease, so the bridge keeps the link (it still hears us).
-        while t0.elapsed() < Duration::from_secs(8) {
-            for sou in &sous {
-                let selectors = match cache {
-                    false => [keys::bridge_history(rig, sou), keys::bridge_raw_history(rig, sou)]
-                        .map(|k| format!("{k}?epoch={epoch};from=0;to=100000000")),
-                    true => [keys::sou(rig, sou), keys::raw(rig, sou)].map(|k| format!("{k}/@adv/**")),
-                };
-                for sel in selectors {
-                    // Fire and forget: the replies cannot reach us while muted.
-                    // (A cache replies on the stream's own key, as zenoh-ext's recovery accepts.)
-                    let _ = s.get(sel).accept_replies(ReplyKeyExpr::Any).consolidation(ConsolidationMode::None).timeout(Duration::from_millis(500)).await;
-                }
+    frozen.store(true, Ordering::Relaxed);
+    let mut asked = 0;
+    // Shorter than Zenoh's 10 s lease.
+    while t0.elapsed() < Duration::from_secs(8) {
+        for sou in &sous {
+            let selectors = match cache {
+                false => [keys::bridge_history(rig, sou), keys::bridge_raw_history(rig, sou)]
+                    .map(|k| format!("{k}?epoch={epoch};from=0;to=100000000")),
+                true => [keys::sou(rig, sou), keys::raw(rig, sou)].map(|k| format!("{k}/@adv/**")),
+            };
+            for sel in selectors {
+                // Fire and forget: the replies cannot reach us while frozen. (A cache replies on
+                // the stream's own key, as zenoh-ext's recovery accepts.)
+                let _ = s.get(sel).accept_replies(ReplyKeyExpr::Any).consolidation(ConsolidationMode::None).timeout(Duration::from_millis(500)).await;
+                asked += 1;
             }
-            tokio::time::sleep(Duration::from_millis(250)).await;
         }
+        tokio::time::sleep(Duration::from_millis(250)).await;
     }
+    frozen.store(false, Ordering::Relaxed);
     let (l1, t1) = (lines(), std::time::Instant::now());
     let rate = (l1 - l0) as f64 / (t1 - t0).as_secs_f64();
     tokio::time::sleep(Duration::from_secs(6)).await;
     // Positive control: what was asked for during the stall answers in full over a new link (the
-    // bridge may have closed the stalled one, which this client learns of only at its lease's end).
+    // bridge may have closed the stalled one).
     let s = zenoh::open(client_config(&ep)).await.expect("a second client session to the bridge");
     let control = match cache {
         false => format!("{}?epoch={epoch};from=0;to=100000000", keys::bridge_history(rig, &sous[0])),
@@ -567,7 +565,7 @@ async fn queries_over_a_stalled_link(name: &str, cache: bool) {
     while let Ok(r) = got.recv_async().await {
         answers += usize::from(r.result().is_ok());
     }
-    println!("{control}: {answers} replies over the healthy link");
+    println!("{control}: {answers} replies over a healthy link; {asked} queries sent while the first link was stalled");
     assert!(answers > 500, "{control}: {answers} replies after the stall (positive control)");
     let mut watch = Proc::start("sou-watch", &["--rig", rig, "--status", "--connect", &ep, "--mode", "client", "--no-multicast-scouting"], d);
     let (ok, text) = watch.wait_output(Duration::from_secs(20));
@@ -575,7 +573,7 @@ async fn queries_over_a_stalled_link(name: &str, cache: bool) {
     let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("status JSON: {e}: {text}"));
     let (_, report) = sim.interrupt(Duration::from_secs(15));
     let lost = lost_between_units_and_bridge(st["sous"].as_array().unwrap(), &report);
-    println!("muted link: the bridge logged {rate:.0} frames/s");
+    println!("stalled querier: the bridge logged {rate:.0} frames/s");
     assert!(lost.is_empty(), "frames lost between the units and the bridge while a querier's link stalled: {lost:?}");
     assert!(rate > 0.93 * 1200.0, "the bridge logged {rate:.0} frames/s while a querier's link stalled, the units send 1,200/s");
     let (ok, _) = bridge.interrupt(Duration::from_secs(15));
