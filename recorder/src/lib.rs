@@ -1,7 +1,7 @@
 //! `mocap-record`: lossless session recording over lossy links.
 //!
 //! ```text
-//! AdvancedSubscriber (recovery)  ──► on_sample: check key, decode, account ──► writer thread
+//! subscriber (live samples)      ──► on_sample: check key, decode, account ──► writer thread
 //!   mocap/<rig>/sou/*, raw/*           per (rig, kind, SOU, epoch) seq (account.rs)   samples.mcap + raw.csv
 //! gap filler (every 0.5 s) ──► bridge history queryables, paged ──┘               (files.rs)
 //! control queryable mocap/<rig>/recorder/<name>/control: start <session> | stop | mark <text> | status
@@ -18,6 +18,16 @@
 //! status queryable), so it begins exactly where it was asked to, whatever Zenoh delivers first;
 //! it ends at the bridge's sequence numbers at `stop`. In between, every gap is fetched from the
 //! bridge's history, and only samples the bridge no longer holds are recorded as lost, by range.
+//!
+//! Gaps are filled only from the bridge's history queryable, never through zenoh-ext's recovery
+//! (which asks the bridge's per-stream caches). zenoh-ext answers a cache query holding a lock that
+//! every put on that stream takes, and its replies wait for room on the recorder's link: on a
+//! congested link (the very moment samples go missing) each recovery query held up the bridge's
+//! port behind it. Measured: 6 raw-mode units into a bridge on a 2-core machine overloaded by the
+//! test suite and two busy loops, recorded with recovery, dropped 500–530 frames a unit at the
+//! units (their ports unread; 2,000 with Zenoh's 5 s `wait_before_close`), and the fused joints
+//! erred 10–48°; without recovery, see the README. The history queryable answers on the bridge's
+//! own threads and takes no lock a put waits for.
 
 pub mod account;
 pub mod files;
@@ -33,7 +43,6 @@ use anyhow::Context;
 use mocap_wire::{decode, keys, RawSample, SeqRange, SouSample};
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
-use zenoh_ext::{AdvancedSubscriberBuilderExt, RecoveryConfig};
 
 use account::{fingerprint, Offer, Stream, StreamId};
 use files::SessionWriter;
@@ -173,7 +182,6 @@ pub async fn run(config: RecorderConfig, session: zenoh::Session, shutdown: Canc
         let subscribed = zenoh::key_expr::KeyExpr::try_from(k.clone()).map_err(|e| anyhow::anyhow!("--key {k:?}: {e}"))?;
         let sub = session
             .declare_subscriber(k.clone())
-            .recovery(RecoveryConfig::default().heartbeat())
             .callback(move |s| {
                 on_sample(&st, &subscribed, s.key_expr(), &s.payload().to_bytes());
             })
