@@ -33,7 +33,8 @@ pub struct StreamCounts {
     pub first_seq: u64,
     pub last_seq: Option<u64>,
     pub received: u64,
-    /// Of `received`, how many arrived after their gap was noticed (Zenoh recovery or our fetch).
+    /// Of `received`, how many arrived after their gap was noticed (a late delivery or our fetch
+    /// from the bridge's history).
     pub recovered: u64,
     pub lost: u64,
     pub lost_ranges: Vec<LostRange>,
