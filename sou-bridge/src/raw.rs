@@ -201,6 +201,10 @@ impl RawUnit {
         if let Some(prev) = self.last_seq {
             if f.seq != prev.wrapping_add(1) {
                 self.seq_gaps += 1;
+                // An interval across lost frames is not the magnetometer's period.
+                for s in &mut self.sensors {
+                    s.stats.last_mag_us = None;
+                }
             }
         }
         self.last_seq = Some(f.seq);
@@ -245,6 +249,7 @@ impl RawUnit {
             let Some(imu) = &f.sensors[k] else {
                 s.stats.missing += 1;
                 s.last_counts = None;
+                s.stats.last_mag_us = None;
                 continue;
             };
             let (acc_sat, gyr_sat) = imu.saturated();
@@ -412,6 +417,26 @@ mod tests {
             }
             last = Some(p);
         }
+    }
+
+    /// The reported magnetometer rate is the magnetometer's, also just after frames were lost:
+    /// the interval across a gap is not averaged in (it was, and read 86 Hz for 100 Hz here).
+    #[test]
+    fn lost_frames_do_not_lower_the_reported_magnetometer_rate() {
+        let mut u = RawUnit::new("N3");
+        let mut k = 0u32;
+        for n in 0..1100u32 {
+            if n == 1000 {
+                k += 81; // 81 frames lost: 405 ms
+            }
+            let fresh = if k.is_multiple_of(2) { flags::S0_MAG_FRESH } else { 0 };
+            u.process(&frame(k, k * 5000, Some(level(1)), None, fresh), 1_000_000_000 + k as u64 * 5000 + 1200);
+            k += 1;
+        }
+        let st = u.status();
+        assert_eq!(st["unit_seq_gaps"], 1, "{st}");
+        let hz = st["sensors"][0]["mag_hz"].as_f64().unwrap();
+        assert!((hz - 100.0).abs() < 1.0, "mag_hz {hz} after a gap, the magnetometer runs at 100 Hz");
     }
 
     #[test]
