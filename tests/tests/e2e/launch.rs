@@ -24,8 +24,23 @@ struct Launch {
 
 impl Launch {
     fn start(name: &str, args: &[&str], stderr: &Path) -> Launch {
+        use std::os::unix::process::CommandExt;
         let bin_dir = bin("sou-bridge").parent().unwrap().to_path_buf();
-        let mut child = Command::new("bash")
+        let mut cmd = Command::new("bash");
+        // A shell cannot trap a signal that was ignored when it started, and a test run started
+        // in the background of a non-interactive shell (`cmd &`, `nohup`) inherits SIGINT and
+        // SIGQUIT ignored: the script's Ctrl-C handling, tested below, would be switched off by
+        // how the tests were started. Give the script the disposition a terminal gives it.
+        // SAFETY: between fork and exec only `signal`, which is async-signal-safe, is called.
+        unsafe {
+            cmd.pre_exec(|| {
+                use nix::sys::signal::{signal, SigHandler, Signal};
+                signal(Signal::SIGINT, SigHandler::SigDfl).map_err(std::io::Error::from)?;
+                signal(Signal::SIGQUIT, SigHandler::SigDfl).map_err(std::io::Error::from)?;
+                Ok(())
+            });
+        }
+        let mut child = cmd
             .arg(script(name))
             .args(args)
             .env("MOCAP_BIN", &bin_dir)
