@@ -357,7 +357,10 @@ async fn roles_hold_for_every_identity() {
 
     // ---- amplification: zenoh-ext caches are not readable by readers; history is paged ----------------
     let adv = format!("mocap/{rig}/sou/N0/@adv/**");
-    for id in ["watch", "blender", "processor"] {
+    // The recorder too: it fills gaps from the history below, and a cache answers holding a lock the
+    // bridge's puts take. (That this key does answer where no ACL stands is shown by
+    // recorder.rs::cache_queries_over_a_stalled_link_never_stall_a_port.)
+    for id in ["watch", "blender", "processor", "recorder"] {
         let r = replies(&sess[id], &adv, None, Duration::from_secs(2)).await;
         assert!(r.is_empty(), "{id} read the zenoh-ext cache: {} replies", r.len());
     }
@@ -384,16 +387,10 @@ async fn roles_hold_for_every_identity() {
         }
         other => panic!("a wrong epoch should be one error reply naming the current one, got {other:?}"),
     }
-    // The recorder may recover from the caches (a whole cache, in this crafted query: the bound is the
-    // cache's depth); the bridge logs a bounded number of lines for it.
-    let r = replies(&sess["recorder"], &adv, None, Duration::from_secs(3)).await;
-    let bytes: usize = r.iter().map(|x| match x { Ok(b) | Err(b) => b.len() }).sum();
-    eprintln!("recorder's whole-cache @adv query (allowed): {} replies, {bytes} bytes", r.len());
-    assert!(!r.is_empty(), "positive control: the recorder may query the zenoh-ext cache");
     tokio::time::sleep(Duration::from_millis(500)).await;
     let log = bridge.stderr_text();
     let warn_lines = log.lines().filter(|l| l.contains("Error replying")).count();
-    assert!(warn_lines <= 2, "the bridge logged {warn_lines} 'Error replying' lines for one cache query");
+    assert!(warn_lines <= 2, "the bridge logged {warn_lines} 'Error replying' lines for the refused cache queries");
 
     // ---- allowed for readers: samples, frames, status, history, liveliness -----------------------------
     assert!(count_under(&watch_seen, &format!("mocap/{rig}/sou/")) > 100, "watch received few samples");
