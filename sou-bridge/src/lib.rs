@@ -58,13 +58,13 @@ const ZENOH_WAIT_BEFORE_CLOSE_US: u64 = 5_000_000;
 /// already sets a value of its own.
 pub fn bound_stalled_link_wait(config: &mut zenoh::Config, wait: Option<Duration>) -> anyhow::Result<()> {
     let current: Option<u64> = config.get_json(WAIT_BEFORE_CLOSE).ok().and_then(|v| v.trim().parse().ok());
-    let us = match wait {
-        Some(w) => w.as_micros() as u64,
-        None if current.is_some_and(|c| c != ZENOH_WAIT_BEFORE_CLOSE_US) => {
-            tracing::info!("Zenoh {WAIT_BEFORE_CLOSE} = {} µs, from the config file", current.unwrap_or_default());
+    let us = match (wait, current) {
+        (Some(w), _) => w.as_micros() as u64,
+        (None, Some(own)) if own != ZENOH_WAIT_BEFORE_CLOSE_US => {
+            tracing::info!("Zenoh {WAIT_BEFORE_CLOSE} = {own} µs, from the config file");
             return Ok(());
         }
-        None => STALLED_LINK_WAIT.as_micros() as u64,
+        (None, _) => STALLED_LINK_WAIT.as_micros() as u64,
     };
     config
         .insert_json5(WAIT_BEFORE_CLOSE, &us.to_string())

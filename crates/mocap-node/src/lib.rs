@@ -72,8 +72,7 @@ impl ZenohArgs {
 
     /// Opens the Zenoh session.
     pub async fn open(&self) -> anyhow::Result<zenoh::Session> {
-        let config = self.to_config()?;
-        zenoh::open(config).await.map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))
+        open_session(self.to_config()?).await
     }
 
     /// Opens the Zenoh session unless `shutdown` comes first (a client config may retry its
@@ -91,12 +90,15 @@ impl ZenohArgs {
     ) -> anyhow::Result<zenoh::Session> {
         let mut config = self.to_config()?;
         adjust(&mut config)?;
-        let open = zenoh::open(config);
         tokio::select! {
-            s = open => s.map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}")),
+            s = open_session(config) => s,
             _ = shutdown.cancelled() => anyhow::bail!("stopped before the Zenoh session opened"),
         }
     }
+}
+
+async fn open_session(config: zenoh::Config) -> anyhow::Result<zenoh::Session> {
+    zenoh::open(config).await.map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))
 }
 
 /// How often one library warning (one callsite) may be logged; the rest are counted.

@@ -509,11 +509,15 @@ async fn queries_over_a_stalled_link(cache: bool) {
     // Every stream, so the link carries the bridge's full load, as a recorder's does. While
     // `frozen`, the callback holds the thread that reads this link: the client reads nothing more.
     let frozen = std::sync::Arc::new(AtomicBool::new(false));
-    let f = frozen.clone();
+    // Set once a sample arrived while frozen: the receive thread really was held (else the test
+    // would pass without any stall).
+    let held = std::sync::Arc::new(AtomicBool::new(false));
+    let (f, h) = (frozen.clone(), held.clone());
     let _all = s
         .declare_subscriber(format!("mocap/{rig}/**"))
         .callback(move |_| {
             while f.load(Ordering::Relaxed) {
+                h.store(true, Ordering::Relaxed);
                 std::thread::sleep(Duration::from_millis(5));
             }
         })
@@ -550,6 +554,7 @@ async fn queries_over_a_stalled_link(cache: bool) {
         tokio::time::sleep(Duration::from_millis(250)).await;
     }
     frozen.store(false, Ordering::Relaxed);
+    assert!(held.load(Ordering::Relaxed), "no sample reached the querier while frozen: its link never stalled");
     let (l1, t1) = (lines(), std::time::Instant::now());
     let rate = (l1 - l0) as f64 / (t1 - t0).as_secs_f64();
     tokio::time::sleep(Duration::from_secs(6)).await;
