@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Measures sou-bridge's CPU and memory with simulated SOUs (a proxy for the Pi; see deploy/pi.md).
 #
-#   deploy/launch/measure-bridge.sh [--bin DIR] [--seconds 30] [--warm 5] [--rate 26] [--format v1|v2|v3] [--record] COUNT...
+#   deploy/launch/measure-bridge.sh [--bin DIR] [--seconds 30] [--warm 5] [--rate 26] [--format v1|v2|v3] [--record]
+#                                   [--pin-harness CPUS] [--pin-bridge CPUS] COUNT...
 #
 # For each COUNT: sou-sim --count COUNT --rate RATE --format FORMAT, sou-bridge on its ptys with a
 # local log and one subscriber (sou-watch) on loopback; after WARM seconds (default 5), samples
@@ -14,9 +15,14 @@
 # grows until then (RSS after 35 s is not the RSS of a bridge that runs all day).
 # --record: a recorder (mocap-record run) records the rig as well, so every stream, raw frames
 # included, goes over the network (the bridge's load while a session is recorded).
+# --pin-harness CPUS: run the simulator, the subscriber and the recorder under `taskset -c CPUS`, so
+# they stand in for hardware and a laptop without sharing the bridge's caches and run queue (on a
+# Pi they do not run beside it); the bridge itself stays free to run anywhere.
+# --pin-bridge CPUS: run the bridge under `taskset -c CPUS` (what systemd's CPUAffinity= does).
 set -euo pipefail
 repo="$(cd "$(dirname "$0")/../.." && pwd)"
 bin="$repo/target/release"; seconds=30; warm=5; rate=; format=v1; record=; counts=()
+harness=(); bridge=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --bin) bin="$2"; shift 2 ;;
@@ -25,6 +31,8 @@ while [ $# -gt 0 ]; do
     --rate) rate="$2"; shift 2 ;;
     --format) format="$2"; shift 2 ;;
     --record) record=1; shift ;;
+    --pin-harness) harness=(taskset -c "$2"); shift 2 ;;
+    --pin-bridge) bridge=(taskset -c "$2"); shift 2 ;;
     -h|--help) awk 'NR>1 && /^#/ { sub(/^# ?/, ""); print; next } NR>1 { exit }' "$0"; exit 0 ;;
     *) counts+=("$1"); shift ;;
   esac
@@ -43,15 +51,15 @@ echo "sous rate_hz cpu_pct rss_kib rss_peak_kib lines_per_s"
 for n in "${counts[@]}"; do
   d="$(mktemp -d /tmp/mocap-measure.XXXXXX)"
   port=$(( 20000 + RANDOM % 12000 ))
-  "$bin/sou-sim" --count "$n" --rate "$rate" --format "$format" --dir "$d" --boot 0.2 > /dev/null 2> "$d/sim.log" & sim=$!
-  "$bin/sou-bridge" --rig measure --port "$d/ttySOU*$baud" --log "$d/table4.log" \
+  "${harness[@]}" "$bin/sou-sim" --count "$n" --rate "$rate" --format "$format" --dir "$d" --boot 0.2 > /dev/null 2> "$d/sim.log" & sim=$!
+  "${bridge[@]}" "$bin/sou-bridge" --rig measure --port "$d/ttySOU*$baud" --log "$d/table4.log" \
     --listen "tcp/127.0.0.1:$port" --no-multicast-scouting 2> "$d/bridge.log" & br=$!
   sleep 1
-  "$bin/sou-watch" --rig measure --connect "tcp/127.0.0.1:$port" --no-multicast-scouting \
+  "${harness[@]}" "$bin/sou-watch" --rig measure --connect "tcp/127.0.0.1:$port" --no-multicast-scouting \
     --mode client --duration $((warm + seconds + 5)) > "$d/watch.json" 2> "$d/watch.log" & w=$!
   pids=("$w" "$br" "$sim")
   if [ -n "$record" ]; then
-    "$bin/mocap-record" run --rig measure --name measure --out "$d/sessions" --connect "tcp/127.0.0.1:$port" \
+    "${harness[@]}" "$bin/mocap-record" run --rig measure --name measure --out "$d/sessions" --connect "tcp/127.0.0.1:$port" \
       --no-multicast-scouting --mode client > "$d/rec.log" 2>&1 & rec=$!
     pids+=("$rec")
   fi
