@@ -585,6 +585,125 @@ async fn queries_over_a_stalled_link(cache: bool) {
     assert!(ok, "bridge did not stop cleanly");
 }
 
+/// What a third-party user with zenoh-ext's recovery (`AdvancedSubscriber`, `RecoveryConfig`) gets
+/// from the bridge's AdvancedPublisher caches (issue 2: "so subscribers can recover gaps"): every
+/// sample its congested link dropped, back, in order, with no miss reported. The link congests for
+/// real: the subscriber's session stops reading for 6 s (a callback holds its receive thread; its
+/// socket buffer is 64 KB) while the bridge, whose own send buffer is 64 KB too (`--config`), puts
+/// 2,400 samples/s with `CongestionControl::Drop`. A plain subscriber on the same session is the
+/// positive control: it must see the gap. And the recovery's cache replies, sent inside the
+/// cache's lock that every put takes, must not cost a frame between units and bridge.
+///
+/// Recovery by `periodic_queries`, not `heartbeat()`: with `heartbeat()` zenoh-ext 1.10.2 reported
+/// 936–945 of the ~1,020 dropped samples missed in 3 runs of 3, although the cache held every one
+/// of them (a query after the test got them all). A heartbeat sent before the drops began arrives
+/// after them; it asks only up to its own sequence number, and when that query ends,
+/// `flush_sequenced_source` declares everything between it and the live samples waiting behind it
+/// missed, never asked for. A periodic query asks from the last delivered sample on, unbounded.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_advanced_subscriber_recovers_what_a_congested_link_dropped() {
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    use std::sync::{Arc, Mutex};
+    use zenoh_ext::{AdvancedSubscriberBuilderExt, RecoveryConfig};
+    let _one_at_a_time = crate::full_rate().await;
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let rig = "advrec";
+    let port = mocap_tests::unused_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let sim = Proc::start("sou-sim", &["--dir", d.to_str().unwrap(), "--count", "6", "--rate", "200", "--format", "v3", "--duration", "50", "--boot", "0.2"], d);
+    let glob = format!("{}/ttySOU*@500000", d.display());
+    let log = d.join("bridge.log");
+    let cfg = d.join("bridge.json5");
+    // The bridge's send buffer small (no autotuning to 4 MB): its queue fills within a second.
+    std::fs::write(&cfg, "{ transport: { link: { tcp: { so_sndbuf: 65536 } } } }").unwrap();
+    let bridge = Proc::start(
+        "sou-bridge",
+        &["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--listen", &ep, "--no-multicast-scouting", "--rescan", "0.2",
+          "--config", cfg.to_str().unwrap()],
+        d,
+    );
+    let mut config = client_config(&ep);
+    config.insert_json5("transport/link/tcp/so_rcvbuf", "65536").unwrap();
+    let s = eventually(Duration::from_secs(20), || async { zenoh::open(config.clone()).await.ok() })
+        .await
+        .expect("a client session to the bridge");
+    let status = eventually(Duration::from_secs(20), || {
+        let s = s.clone();
+        async move { query_json(&s, &keys::bridge_status(rig), None).await.filter(|v| v["sous"].as_array().is_some_and(|a| a.len() == 6)) }
+    })
+    .await
+    .expect("the bridge's status with 6 units");
+    let sou = status["sous"][0]["sou"].as_str().unwrap().to_string();
+    let key = keys::sou(rig, &sou);
+    let seq_of = |sample: &zenoh::sample::Sample| mocap_wire::decode::<mocap_wire::SouSample>(&sample.payload().to_bytes()).ok().map(|x| x.seq);
+    // The plain subscriber takes every stream (the link carries the bridge's full load) and, while
+    // `frozen`, holds the thread that reads this link.
+    let frozen = Arc::new(AtomicBool::new(false));
+    let plain: Arc<Mutex<Vec<u64>>> = Default::default();
+    let (f, p, k) = (frozen.clone(), plain.clone(), key.clone());
+    let _all = s
+        .declare_subscriber(format!("mocap/{rig}/**"))
+        .callback(move |x| {
+            if x.key_expr().as_str() == k {
+                if let Some(seq) = seq_of(&x) {
+                    p.lock().unwrap().push(seq);
+                }
+            }
+            while f.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        })
+        .await
+        .unwrap();
+    let advanced: Arc<Mutex<Vec<u64>>> = Default::default();
+    let a = advanced.clone();
+    let sub = s
+        .declare_subscriber(key.clone())
+        .recovery(RecoveryConfig::default().periodic_queries(Duration::from_secs(1)))
+        .query_timeout(Duration::from_secs(10))
+        .callback(move |x| {
+            if let Some(seq) = seq_of(&x) {
+                a.lock().unwrap().push(seq);
+            }
+        })
+        .await
+        .expect("an AdvancedSubscriber with recovery");
+    let missed = Arc::new(AtomicU64::new(0));
+    let m = missed.clone();
+    let _misses = sub.sample_miss_listener().callback(move |miss| { m.fetch_add(u64::from(miss.nb()), Ordering::Relaxed); }).await.unwrap();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    frozen.store(true, Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_secs(6)).await;
+    frozen.store(false, Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_secs(12)).await;
+    let (plain, advanced) = (plain.lock().unwrap().clone(), advanced.lock().unwrap().clone());
+    // The largest hole in what the plain subscriber saw: the congested link's drops.
+    let (hole_from, hole) = plain.windows(2).map(|w| (w[0] + 1, w[1].saturating_sub(w[0] + 1))).max_by_key(|h| h.1).unwrap_or((0, 0));
+    println!(
+        "advanced subscriber on {key}: plain subscriber {} samples, largest hole {hole} from seq {hole_from}; advanced {} samples ({}..={}), {} missed",
+        plain.len(), advanced.len(), advanced.first().unwrap_or(&0), advanced.last().unwrap_or(&0), missed.load(Ordering::Relaxed)
+    );
+    assert!(hole >= 200, "the congested link dropped {hole} consecutive samples of {key} (positive control: the test congests nothing)");
+    let breaks: Vec<(u64, u64)> = advanced.windows(2).filter(|w| w[1] != w[0] + 1).map(|w| (w[0], w[1])).take(5).collect();
+    assert!(breaks.is_empty(), "the AdvancedSubscriber delivered {key} with breaks {breaks:?} (first of them)");
+    assert!(
+        advanced.first().is_some_and(|&f| f < hole_from) && advanced.last().is_some_and(|&l| l >= hole_from + hole),
+        "the AdvancedSubscriber's samples do not span the hole at {hole_from} (+{hole})"
+    );
+    assert_eq!(missed.load(Ordering::Relaxed), 0, "misses reported by the AdvancedSubscriber");
+    let mut watch = Proc::start("sou-watch", &["--rig", rig, "--status", "--connect", &ep, "--mode", "client", "--no-multicast-scouting"], d);
+    let (ok, text) = watch.wait_output(Duration::from_secs(20));
+    assert!(ok, "sou-watch --status: {text}");
+    let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("status JSON: {e}: {text}"));
+    let (_, report) = sim.interrupt(Duration::from_secs(15));
+    let lost = lost_between_units_and_bridge(st["sous"].as_array().unwrap(), &report);
+    assert!(lost.is_empty(), "frames lost between the units and the bridge while an AdvancedSubscriber recovered: {lost:?}");
+    drop(sub);
+    let (ok, _) = bridge.interrupt(Duration::from_secs(15));
+    assert!(ok, "bridge did not stop cleanly");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_unwritable_output_directory_is_a_clear_error() {
     if let Some(why) = root_test_unavailable(&["mount"]) {
