@@ -453,6 +453,61 @@ fn lost_between_units_and_bridge(sous: &[serde_json::Value], report: &str) -> Ve
     lost
 }
 
+/// 6 v3 units at 200 Hz (`sou-sim` for `seconds`) into a bridge listening on loopback, for the tests
+/// that stall one of its links; `bridge_args` are added to the bridge's command line.
+struct UnitsAtFullRate {
+    sim: Proc,
+    bridge: Proc,
+    ep: String,
+    /// The bridge's Table 4 log: one line per frame it read.
+    log: std::path::PathBuf,
+}
+
+impl UnitsAtFullRate {
+    fn start(rig: &str, seconds: u32, bridge_args: &[&str], d: &Path) -> UnitsAtFullRate {
+        let ep = format!("tcp/127.0.0.1:{}", mocap_tests::unused_port());
+        let sim = Proc::start("sou-sim", &["--dir", d.to_str().unwrap(), "--count", "6", "--rate", "200", "--format", "v3", "--duration", &seconds.to_string(), "--boot", "0.2"], d);
+        let glob = format!("{}/ttySOU*@500000", d.display());
+        let log = d.join("bridge.log");
+        let mut args = vec!["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--listen", &ep, "--no-multicast-scouting", "--rescan", "0.2"];
+        args.extend_from_slice(bridge_args);
+        let bridge = Proc::start("sou-bridge", &args, d);
+        UnitsAtFullRate { sim, bridge, ep, log }
+    }
+
+    /// A client session whose socket's receive buffer is 64 KB (no autotuning): once it stops
+    /// reading, the bridge's side of its link backs up after 64 KB, not 32 MB. Returned with the
+    /// bridge's status once all 6 units are in it.
+    async fn slow_reader(&self, rig: &str) -> (zenoh::Session, serde_json::Value) {
+        let mut config = client_config(&self.ep);
+        config.insert_json5("transport/link/tcp/so_rcvbuf", "65536").unwrap();
+        let s = eventually(Duration::from_secs(20), || async { zenoh::open(config.clone()).await.ok() })
+            .await
+            .expect("a client session to the bridge");
+        let status = eventually(Duration::from_secs(20), || {
+            let s = s.clone();
+            async move { query_json(&s, &keys::bridge_status(rig), None).await.filter(|v| v["sous"].as_array().is_some_and(|a| a.len() == 6)) }
+        })
+        .await
+        .expect("the bridge's status with 6 units");
+        (s, status)
+    }
+
+    /// Stops units and bridge (the bridge must stop cleanly) and returns the units whose frames
+    /// went missing between unit and bridge ([`lost_between_units_and_bridge`]).
+    fn stop(self, rig: &str, d: &Path) -> Vec<String> {
+        let mut watch = Proc::start("sou-watch", &["--rig", rig, "--status", "--connect", &self.ep, "--mode", "client", "--no-multicast-scouting"], d);
+        let (ok, text) = watch.wait_output(Duration::from_secs(20));
+        assert!(ok, "sou-watch --status: {text}");
+        let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("status JSON: {e}: {text}"));
+        let (_, report) = self.sim.interrupt(Duration::from_secs(15));
+        let lost = lost_between_units_and_bridge(st["sous"].as_array().unwrap(), &report);
+        let (ok, _) = self.bridge.interrupt(Duration::from_secs(15));
+        assert!(ok, "bridge did not stop cleanly");
+        lost
+    }
+}
+
 /// History queries from a querier that has stopped reading its link (its Zenoh receive thread
 /// frozen, its socket's buffer small), while its queries still arrive: each page's replies fill the
 /// bridge's side of the link and then wait, up to Zenoh's `wait_before_close` a reply (a reply
@@ -490,22 +545,10 @@ async fn queries_over_a_stalled_link(cache: bool) {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let rig = "qstall";
-    let port = mocap_tests::unused_port();
-    let ep = format!("tcp/127.0.0.1:{port}");
-    let sim = Proc::start("sou-sim", &["--dir", d.to_str().unwrap(), "--count", "6", "--rate", "200", "--format", "v3", "--duration", "45", "--boot", "0.2"], d);
-    let glob = format!("{}/ttySOU*@500000", d.display());
-    let log = d.join("bridge.log");
-    let bridge = Proc::start(
-        "sou-bridge",
-        &["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--listen", &ep, "--no-multicast-scouting", "--rescan", "0.2"],
-        d,
-    );
-    // A small receive buffer (no autotuning): the bridge's replies back up after 64 KB, not 32 MB.
-    let mut config = client_config(&ep);
-    config.insert_json5("transport/link/tcp/so_rcvbuf", "65536").unwrap();
-    let s = eventually(Duration::from_secs(20), || async { zenoh::open(config.clone()).await.ok() })
-        .await
-        .expect("a client session to the bridge");
+    let units = UnitsAtFullRate::start(rig, 45, &[], d);
+    let (ep, log) = (units.ep.clone(), units.log.clone());
+    // The bridge's replies back up after 64 KB.
+    let (s, status) = units.slow_reader(rig).await;
     // Every stream, so the link carries the bridge's full load, as a recorder's does. While
     // `frozen`, the callback holds the thread that reads this link: the client reads nothing more.
     let frozen = std::sync::Arc::new(AtomicBool::new(false));
@@ -523,12 +566,6 @@ async fn queries_over_a_stalled_link(cache: bool) {
         })
         .await
         .unwrap();
-    let status = eventually(Duration::from_secs(20), || {
-        let s = s.clone();
-        async move { query_json(&s, &keys::bridge_status(rig), None).await.filter(|v| v["sous"].as_array().is_some_and(|a| a.len() == 6)) }
-    })
-    .await
-    .expect("the bridge's status with 6 units");
     let epoch = status["epoch"].as_u64().unwrap();
     let sous: Vec<String> = status["sous"].as_array().unwrap().iter().map(|u| u["sou"].as_str().unwrap().to_string()).collect();
     tokio::time::sleep(Duration::from_secs(2)).await;
@@ -572,17 +609,10 @@ async fn queries_over_a_stalled_link(cache: bool) {
     }
     println!("{control}: {answers} replies over a healthy link; {asked} queries sent while the first link was stalled");
     assert!(answers > 500, "{control}: {answers} replies after the stall (positive control)");
-    let mut watch = Proc::start("sou-watch", &["--rig", rig, "--status", "--connect", &ep, "--mode", "client", "--no-multicast-scouting"], d);
-    let (ok, text) = watch.wait_output(Duration::from_secs(20));
-    assert!(ok, "sou-watch --status: {text}");
-    let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("status JSON: {e}: {text}"));
-    let (_, report) = sim.interrupt(Duration::from_secs(15));
-    let lost = lost_between_units_and_bridge(st["sous"].as_array().unwrap(), &report);
+    let lost = units.stop(rig, d);
     println!("stalled querier: the bridge logged {rate:.0} frames/s");
     assert!(lost.is_empty(), "frames lost between the units and the bridge while a querier's link stalled: {lost:?}");
     assert!(rate > 0.93 * 1200.0, "the bridge logged {rate:.0} frames/s while a querier's link stalled, the units send 1,200/s");
-    let (ok, _) = bridge.interrupt(Duration::from_secs(15));
-    assert!(ok, "bridge did not stop cleanly");
 }
 
 /// What a third-party user with zenoh-ext's recovery (`AdvancedSubscriber`, `RecoveryConfig`) gets
@@ -609,31 +639,11 @@ async fn an_advanced_subscriber_recovers_what_a_congested_link_dropped() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let rig = "advrec";
-    let port = mocap_tests::unused_port();
-    let ep = format!("tcp/127.0.0.1:{port}");
-    let sim = Proc::start("sou-sim", &["--dir", d.to_str().unwrap(), "--count", "6", "--rate", "200", "--format", "v3", "--duration", "50", "--boot", "0.2"], d);
-    let glob = format!("{}/ttySOU*@500000", d.display());
-    let log = d.join("bridge.log");
     let cfg = d.join("bridge.json5");
     // The bridge's send buffer small (no autotuning to 4 MB): its queue fills within a second.
     std::fs::write(&cfg, "{ transport: { link: { tcp: { so_sndbuf: 65536 } } } }").unwrap();
-    let bridge = Proc::start(
-        "sou-bridge",
-        &["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--listen", &ep, "--no-multicast-scouting", "--rescan", "0.2",
-          "--config", cfg.to_str().unwrap()],
-        d,
-    );
-    let mut config = client_config(&ep);
-    config.insert_json5("transport/link/tcp/so_rcvbuf", "65536").unwrap();
-    let s = eventually(Duration::from_secs(20), || async { zenoh::open(config.clone()).await.ok() })
-        .await
-        .expect("a client session to the bridge");
-    let status = eventually(Duration::from_secs(20), || {
-        let s = s.clone();
-        async move { query_json(&s, &keys::bridge_status(rig), None).await.filter(|v| v["sous"].as_array().is_some_and(|a| a.len() == 6)) }
-    })
-    .await
-    .expect("the bridge's status with 6 units");
+    let units = UnitsAtFullRate::start(rig, 50, &["--config", cfg.to_str().unwrap()], d);
+    let (s, status) = units.slow_reader(rig).await;
     let sou = status["sous"][0]["sou"].as_str().unwrap().to_string();
     let key = keys::sou(rig, &sou);
     let seq_of = |sample: &zenoh::sample::Sample| mocap_wire::decode::<mocap_wire::SouSample>(&sample.payload().to_bytes()).ok().map(|x| x.seq);
@@ -692,16 +702,9 @@ async fn an_advanced_subscriber_recovers_what_a_congested_link_dropped() {
         "the AdvancedSubscriber's samples do not span the hole at {hole_from} (+{hole})"
     );
     assert_eq!(missed.load(Ordering::Relaxed), 0, "misses reported by the AdvancedSubscriber");
-    let mut watch = Proc::start("sou-watch", &["--rig", rig, "--status", "--connect", &ep, "--mode", "client", "--no-multicast-scouting"], d);
-    let (ok, text) = watch.wait_output(Duration::from_secs(20));
-    assert!(ok, "sou-watch --status: {text}");
-    let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("status JSON: {e}: {text}"));
-    let (_, report) = sim.interrupt(Duration::from_secs(15));
-    let lost = lost_between_units_and_bridge(st["sous"].as_array().unwrap(), &report);
-    assert!(lost.is_empty(), "frames lost between the units and the bridge while an AdvancedSubscriber recovered: {lost:?}");
     drop(sub);
-    let (ok, _) = bridge.interrupt(Duration::from_secs(15));
-    assert!(ok, "bridge did not stop cleanly");
+    let lost = units.stop(rig, d);
+    assert!(lost.is_empty(), "frames lost between the units and the bridge while an AdvancedSubscriber recovered: {lost:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
