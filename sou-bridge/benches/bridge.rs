@@ -76,11 +76,14 @@ async fn throughput() {
     tokio::time::sleep(Duration::from_millis(300)).await;
     const LINES: usize = 200_000;
     let bytes = input(LINES, 12);
-    let settings = PublishSettings { cache_samples: 7200, heartbeat: Duration::from_millis(500) };
+    let settings = PublishSettings { cache_samples: 7200, heartbeat: Duration::from_millis(500), serve: tokio::runtime::Handle::current() };
     let bridge2 = bridge.clone();
     let out = tokio::task::spawn_blocking(move || {
-        let pubs: Vec<_> =
-            (0..12).map(|i| publish::declare(&bridge2, "bench", sou_bridge::hub::StreamKind::Sou, &format!("N{i}"), &settings).unwrap()).collect();
+        // The publishers' caches answer from this hub's history (no query comes in this benchmark).
+        let cache_hub = Arc::new(Hub::new("bench".into(), UtcClock::new(), Duration::from_secs(300), 300 * 250));
+        let pubs: Vec<_> = (0..12)
+            .map(|i| publish::declare(&bridge2, cache_hub.clone(), sou_bridge::hub::StreamKind::Sou, &format!("N{i}"), &settings).unwrap())
+            .collect();
         let mut decode_only = Vec::new();
         let mut no_put = Vec::new();
         let mut full = Vec::new();
@@ -110,7 +113,7 @@ async fn throughput() {
                             let (s, payload) = hub.accept(&names[k], line, hub.clock.at(now), now).unwrap();
                             if mode == 2 {
                                 let idx = s.sou[1..].parse::<usize>().unwrap();
-                                zenoh::Wait::wait(pubs[idx].put(payload)).unwrap();
+                                pubs[idx].put(s.seq, payload).unwrap();
                             } else {
                                 std::hint::black_box(payload);
                             }

@@ -477,7 +477,17 @@ impl Hub {
 
     /// The oldest and newest sequence numbers held for `sou`.
     pub fn history_span(&self, sou: &str) -> Option<(u64, u64)> {
-        self.lock().sous.get(sou)?.history.span()
+        self.stream_span(StreamKind::Sou, sou)
+    }
+
+    /// The oldest and newest sequence numbers held for `sou`'s `kind` stream.
+    pub fn stream_span(&self, kind: StreamKind, sou: &str) -> Option<(u64, u64)> {
+        let g = self.lock();
+        let s = g.sous.get(sou)?;
+        match kind {
+            StreamKind::Sou => s.history.span(),
+            StreamKind::Raw => s.raw_history.span(),
+        }
     }
 
     /// The status report (JSON; layout in docs/wire.md).

@@ -155,21 +155,31 @@ pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: Cancel
         }
         None => (None, None),
     };
-    let publishers = publish::Publishers::new(
-        session.clone(),
-        hub.clone(),
-        publish::PublishSettings { cache_samples: config.cache_samples, heartbeat: config.heartbeat },
-    );
-    let calibration = Arc::new(raw::CalibrationStore::open(config.calibration.clone())?);
-    let out = Outputs { publish: publishers.clone(), log, calibration: calibration.clone() };
-    let ports: PortTable = Default::default();
-    let tasks = tokio_util::task::TaskTracker::new();
     // Queries are answered on threads of their own, never on the port tasks': a reply waits for
     // room on its querier's link (serve.rs), for up to Zenoh's `wait_before_close` (the bridge's
     // `STALLED_LINK_WAIT`) when that link stalls, and a port task behind it on the same thread
     // would stop reading its unit.
     let serving = ServeRuntime::new()?;
     let on = serving.handle();
+    let publishers = publish::Publishers::new(
+        session.clone(),
+        hub.clone(),
+        publish::PublishSettings { cache_samples: config.cache_samples, heartbeat: config.heartbeat, serve: on.clone() },
+    );
+    let calibration = Arc::new(raw::CalibrationStore::open(config.calibration.clone())?);
+    let out = Outputs { publish: publishers.clone(), log, calibration: calibration.clone() };
+    let ports: PortTable = Default::default();
+    let tasks = tokio_util::task::TaskTracker::new();
+    // The port tasks run on Zenoh's transmit runtime (`tx`, one thread unless `ZENOH_RUNTIME`
+    // says otherwise): a put there schedules Zenoh's link writer on the same thread instead of
+    // waking a writer thread, and the writer then sends what several puts batched (publish.rs: a
+    // sixth of the bridge's CPU). Safe because nothing a port task does waits on another thread
+    // for long: no reply is sent from it (queries are answered on `sou-serve`), its puts are
+    // `Drop` and no lock it takes is held across a reply. What it can still wait for is a Zenoh
+    // declaration (a SOU's liveliness token, a stream's publisher, at most once per unit
+    // connecting) on a link already stalled, up to `STALLED_LINK_WAIT`, and a full safety log
+    // queue (log.rs, `block_in_place`).
+    let transmit: tokio::runtime::Handle = (*zenoh_runtime::ZRuntime::TX).clone();
     tasks.spawn_on(serve::serve_status(session.clone(), hub.clone(), shutdown.clone()), &on);
     tasks.spawn_on(serve::serve_control(session.clone(), hub.clone(), ports.clone(), calibration.clone(), shutdown.clone()), &on);
     tasks.spawn_on(serve::serve_history(session.clone(), hub.clone(), hub::StreamKind::Sou, shutdown.clone()), &on);
@@ -206,23 +216,17 @@ pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: Cancel
             warned_empty = false;
             let (tx, rx) = mpsc::channel(4);
             table.insert(path.clone(), tx);
-            tasks.spawn(port::run_port(
-                path,
-                origin,
-                settings,
-                hub.clone(),
-                session.clone(),
-                out.clone(),
-                rx,
-                shutdown.clone(),
-            ));
+            tasks.spawn_on(
+                port::run_port(path, origin, settings, hub.clone(), session.clone(), out.clone(), rx, shutdown.clone()),
+                &transmit,
+            );
         }
     }
     tasks.close();
     tasks.wait().await;
     drop(out);
     drop(ports);
-    publishers.close().await;
+    publishers.close();
     let _ = tokio::task::spawn_blocking(move || {
         if let Some(h) = log_thread {
             let _ = h.join();

@@ -212,7 +212,7 @@ async fn read_port(
                                 if let (Some(log), Some(l)) = (&out.log, log_line) {
                                     log.send(l);
                                 }
-                                publish.put(StreamKind::Sou, &sample.sou, payload);
+                                publish.put(StreamKind::Sou, &sample.sou, sample.seq, payload);
                             }
                             Err(reason) => warn.reject(name, reason, &sou),
                         }
@@ -243,8 +243,8 @@ async fn read_port(
                                     log.send(crate::log::table4_sample(&sample));
                                 }
                                 // The fused sample first: what live viewers wait for.
-                                publish.put(StreamKind::Sou, &sample.sou, sp);
-                                publish.put(StreamKind::Raw, &sample.sou, rp);
+                                publish.put(StreamKind::Sou, &sample.sou, sample.seq, sp);
+                                publish.put(StreamKind::Raw, &sample.sou, sample.seq, rp);
                             }
                             Err(reason) => warn.reject(name, reason, &f.sou),
                         }
