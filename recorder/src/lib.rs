@@ -19,15 +19,18 @@
 //! it ends at the bridge's sequence numbers at `stop`. In between, every gap is fetched from the
 //! bridge's history, and only samples the bridge no longer holds are recorded as lost, by range.
 //!
-//! Gaps are filled only from the bridge's history queryable, never through zenoh-ext's recovery
-//! (which asks the bridge's per-stream caches). zenoh-ext answers a cache query holding a lock that
-//! every put on that stream takes, and its replies wait for room on the recorder's link: on a
-//! congested link (the very moment samples go missing) each recovery query held up the bridge's
-//! port behind it. Measured: 6 raw-mode units into a bridge on a 2-core machine overloaded by the
-//! test suite and two busy loops, recorded with recovery, dropped 500–530 frames a unit at the
-//! units (their ports unread; 2,000 with Zenoh's 5 s `wait_before_close`), and the fused joints
-//! erred 10–48°; without recovery, see the README. The history queryable answers on the bridge's
-//! own threads and takes no lock a put waits for.
+//! Gaps are filled only from the bridge's history queryable, by the samples' own `seq`, never
+//! through zenoh-ext's recovery (which asks the bridge's per-stream caches, a shorter window, by
+//! zenoh-ext's sequence numbers). Why it was decided so: zenoh-ext's own cache, which the bridge
+//! used until 2026-12-18, answered a query holding a lock that every put on that stream took, and
+//! on a congested link (the very moment samples go missing) each recovery query held up the
+//! bridge's port behind it. Measured then: 6 raw-mode units into a bridge on a 2-core machine
+//! overloaded by the test suite and two busy loops, recorded with recovery, dropped 500–530 frames
+//! a unit at the units (their ports unread; 2,000 with Zenoh's 5 s `wait_before_close`), and the
+//! fused joints erred 10–48°; without recovery, see the README. The bridge now answers cache
+//! queries itself, from the same history and on the same threads as history queries (its
+//! publish.rs), so that hazard is gone; the history queryable stays the lossless path (300 s, its
+//! `epoch` check, pages with a summary).
 
 pub mod account;
 pub mod files;

@@ -1,6 +1,6 @@
 //! Bridge benchmarks (a bench binary, not a timed test):
 //!
-//! 1. throughput — lines/s through decode → number → encode → AdvancedPublisher put, on one
+//! 1. throughput — lines/s through decode → number → encode → put (with its zenoh-ext SourceInfo), on one
 //!    thread, with a subscriber connected over loopback TCP. Median of several runs.
 //! 2. latency — 12 SOUs × 100 Hz written into real pseudo-terminals, read by the real bridge
 //!    (`sou_bridge::run`), received by a subscriber in another Zenoh session over loopback TCP:

@@ -40,11 +40,14 @@ pub const ZENOH_VERSION: &str = "1.10.2";
 
 /// How long a Zenoh `Block` message (a reply to a query, a declaration) may wait for room on a
 /// stalled link before Zenoh closes that link, unless configured otherwise (Zenoh's own default
-/// is 5 s). zenoh-ext sends a cache's whole answer inside the cache's lock and every put on that
-/// stream takes the lock, and a reply carries its query's `Block`: the port task putting waits
-/// as long as the reply does, and a unit's frames are lost once its port's buffer is full (a pty
-/// holds 1.7 s of raw-mode frames). With 5 s, a recovery query from a querier that stopped reading
-/// cost every unit 630–670 frames (`recorder::cache_queries_over_a_stalled_link_never_stall_a_port`).
+/// is 5 s). A reply carries its query's `Block`, so each reply to a querier that stopped reading
+/// waits this long, and with it every other query the bridge's two query threads (`sou-serve`)
+/// would answer meanwhile. It once bounded a worse wait: zenoh-ext's cache answered inside a
+/// lock every put of its stream took, so the port task putting waited as long as the reply, and
+/// with 5 s a recovery query from a stalled querier cost every unit 630–670 frames (a pty holds
+/// 1.7 s of raw-mode frames; `recorder::cache_queries_over_a_stalled_link_never_stall_a_port`).
+/// The bridge now answers cache queries itself (publish.rs) and no put waits for a reply; what a
+/// port task can still wait this long for is a declaration on a link already stalled (lib.rs, `run`).
 pub const STALLED_LINK_WAIT: Duration = Duration::from_millis(500);
 
 /// The Zenoh key of that wait, in microseconds.

@@ -30,7 +30,8 @@ struct Cli {
     /// Append every accepted line to FILE in the thesis's Table 4 format (local safety log).
     #[arg(long, value_name = "FILE")]
     log: Option<PathBuf>,
-    /// Seconds of samples each SOU's Zenoh cache holds for subscribers' recovery...
+    /// Seconds of samples each stream's recovery cache answers zenoh-ext's queries from (served
+    /// from the history, so never more than --history-seconds)...
     #[arg(long, default_value_t = 60.0)]
     cache_seconds: f64,
     /// ...at up to this many lines per second per SOU (raw-mode units send 200).
@@ -46,9 +47,9 @@ struct Cli {
     #[arg(long, default_value_t = 3.0)]
     silence: f64,
     /// Milliseconds a reply or declaration may wait for room on a stalled link before Zenoh
-    /// closes that link (its `wait_before_close`; Zenoh's own default is 5000). A cache reply
-    /// waits holding the cache's lock, which every put on that stream takes, so this bounds how
-    /// long a stalled querier can hold up a port (a pty buffers 1.7 s of raw-mode frames).
+    /// closes that link (its `wait_before_close`; Zenoh's own default is 5000). It bounds how
+    /// long a stalled querier holds up the bridge's query threads, and a port announcing its unit
+    /// (a declaration) on a stalled link (a pty buffers 1.7 s of raw-mode frames).
     /// Default 500, unless the --config file sets its own.
     #[arg(long, value_name = "MS", value_parser = clap::value_parser!(u64).range(1..=60_000))]
     stalled_link_ms: Option<u64>,

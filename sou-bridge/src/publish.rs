@@ -7,7 +7,7 @@
 //! gaps from it (`recorder::an_advanced_subscriber_recovers_what_a_congested_link_dropped`):
 //! - every sample carries `SourceInfo(publisher id, sn)`, with `sn` the sample's `seq` (mod 2³²);
 //! - a liveliness token on `<key>/@adv/pub/<zid>/<eid>/_` (publisher detection);
-//! - a heartbeat on that key every `--heartbeat-ms`: the last `sn` put (zenoh-ext's periodic
+//! - a heartbeat on that key every 500 ms: the last `sn` put (zenoh-ext's periodic
 //!   heartbeat, so a subscriber notices losing the *last* samples too);
 //! - a queryable on that key answering zenoh-ext's cache queries (`_sn=A..B`, `A..`, `..B`, `A`;
 //!   `_max=N`: the newest N of them) from the hub's history, limited to the newest

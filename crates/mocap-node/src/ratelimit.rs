@@ -2,7 +2,8 @@
 //!
 //! Our own code limits its warnings at the source, per reason and per port (see the bridge's port
 //! task). Libraries do not: one hostile query on a zenoh-ext cache makes it warn once per cached
-//! sample (measured: 7200 lines for one query). This formatter wraps the usual one and, for WARN and
+//! sample (measured: 7200 lines for one query, when the bridge used zenoh-ext's cache; other
+//! nodes a user builds may). This formatter wraps the usual one and, for WARN and
 //! ERROR events whose target is not one of ours, lets one event per callsite through per window,
 //! counts the rest and appends the count to the next line that gets through.
 

@@ -288,3 +288,158 @@ fn thesis_regex(l: &str) -> bool {
         && f[1].bytes().all(|b| b.is_ascii_alphanumeric())
         && f[2..].iter().all(|x| !x.is_empty() && x.bytes().all(|b| b == b'-' || b == b'.' || b.is_ascii_digit()))
 }
+
+/// The bridge serves zenoh-ext 1.10.2's advanced-publisher protocol itself (sou-bridge/src/publish.rs),
+/// so it is checked here against that protocol directly, beside the AdvancedSubscriber tests in
+/// recorder.rs: every sample's `SourceInfo` sn is its seq; one liveliness token per stream on
+/// `<key>/@adv/pub/<zid>/<eid>/_` naming the samples' source; heartbeats there carrying a seq the
+/// stream reached; cache queries by `_sn` and `_max` answered exactly, on the stream's key, with
+/// each reply's `SourceInfo`; and a late-joining `AdvancedSubscriber` with history gets the newest
+/// samples and then the live ones, without a break or a miss.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_streams_speak_zenoh_ext_advanced_publisher_protocol() {
+    use zenoh::query::{ConsolidationMode, ReplyKeyExpr};
+    use zenoh_ext::{AdvancedSubscriberBuilderExt, HistoryConfig, RecoveryConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (session, loc) = loopback_session().await;
+    let rig = "advproto";
+    let key = keys::sou(rig, "N0");
+    // Live samples of N0 with their SourceInfo.
+    // A sample's SourceInfo: (zid, eid, sn).
+    type Info = Option<(String, u32, u32)>;
+    fn info(s: &zenoh::sample::Sample) -> Info {
+        s.source_info().map(|i| (i.source_id().zid().to_string(), i.source_id().eid(), i.source_sn()))
+    }
+    type Seen = Arc<Mutex<Vec<(u64, Info)>>>;
+    let live: Seen = Default::default();
+    let l = live.clone();
+    let _live = session
+        .declare_subscriber(key.clone())
+        .callback(move |s| {
+            if let Ok(x) = decode::<SouSample>(&s.payload().to_bytes()) {
+                l.lock().unwrap().push((x.seq, info(&s)));
+            }
+        })
+        .await
+        .unwrap();
+    let beats: Arc<Mutex<Vec<(String, u32)>>> = Default::default();
+    let b = beats.clone();
+    let _beats = session
+        .declare_subscriber(format!("{key}/@adv/pub/**"))
+        .callback(move |s| {
+            let sn = zenoh_ext::z_deserialize::<u32>(s.payload()).unwrap_or(u32::MAX);
+            b.lock().unwrap().push((s.key_expr().to_string(), sn));
+        })
+        .await
+        .unwrap();
+    let glob = format!("{}/ttySOU*", d.display());
+    let log = d.join("bridge.log");
+    let bridge = Proc::start("sou-bridge", &bridge_args(rig, &glob, log.to_str().unwrap(), &loc), d);
+    let sim = Proc::start("sou-sim", &["--count", "2", "--dir", d.to_str().unwrap(), "--rate", "50", "--duration", "14", "--boot", "0.2"], d);
+    let seen = eventually(Duration::from_secs(20), || async { (live.lock().unwrap().len() >= 150).then_some(()) }).await;
+    assert!(seen.is_some(), "fewer than 150 samples of {key} within 20 s; bridge:\n{}", bridge.stderr_text());
+
+    // SourceInfo: sn = seq, one source.
+    let snapshot = live.lock().unwrap().clone();
+    let (zid, eid, _) = snapshot[0].1.clone().expect("a live sample without SourceInfo");
+    let source = |seq: u64| Some((zid.clone(), eid, seq as u32));
+    for (seq, info) in &snapshot {
+        assert_eq!(info, &source(*seq), "sample seq {seq}'s SourceInfo");
+    }
+    // Publisher detection: exactly one token, on the key the source names.
+    let tokens: Vec<String> = session
+        .liveliness()
+        .get(format!("{key}/@adv/**"))
+        .timeout(Duration::from_secs(2))
+        .await
+        .unwrap()
+        .into_iter()
+        .filter_map(|r| r.into_result().ok().map(|s| s.key_expr().to_string()))
+        .collect();
+    assert_eq!(tokens.len(), 1, "tokens under {key}/@adv: {tokens:?}");
+    let adv = &tokens[0];
+    assert_eq!(adv, &format!("{key}/@adv/pub/{zid}/{eid}/_"), "the token's key");
+    // Heartbeats: on that key, each naming a seq the stream had reached by then.
+    let beats_now = beats.lock().unwrap().clone();
+    assert!(beats_now.len() >= 2, "{} heartbeats in ≥ 3 s (every 500 ms expected)", beats_now.len());
+    let newest = live.lock().unwrap().last().unwrap().0;
+    for (k, sn) in &beats_now {
+        assert_eq!(k, adv, "a heartbeat's key");
+        assert!(u64::from(*sn) <= newest, "heartbeat sn {sn} beyond the newest seq {newest} seen after it");
+    }
+    assert!(beats_now.windows(2).all(|w| w[0].1 <= w[1].1), "heartbeats went backwards: {beats_now:?}");
+
+    // Cache queries, as zenoh-ext asks them: replies on the stream's key, sn = seq, oldest first.
+    let ask = |params: &'static str| {
+        let (session, adv) = (session.clone(), adv.clone());
+        async move {
+            let got = session
+                .get(format!("{adv}?{params}"))
+                .accept_replies(ReplyKeyExpr::Any)
+                .consolidation(ConsolidationMode::None)
+                .timeout(Duration::from_secs(3))
+                .await
+                .unwrap();
+            let mut out = Vec::new();
+            while let Ok(r) = got.recv_async().await {
+                let s = r.into_result().expect("an error reply to a cache query");
+                let seq = decode::<SouSample>(&s.payload().to_bytes()).expect("a cache reply that is no SouSample").seq;
+                out.push((s.key_expr().to_string(), seq, info(&s)));
+            }
+            out
+        }
+    };
+    let check = |what: &str, got: &[(String, u64, Info)], want: Vec<u64>| {
+        let seqs: Vec<u64> = got.iter().map(|g| g.1).collect();
+        assert_eq!(seqs, want, "{what}: seqs replied");
+        for (k, seq, info) in got {
+            assert_eq!(k, &key, "{what}: a reply's key");
+            assert_eq!(info, &source(*seq), "{what}: reply seq {seq}'s SourceInfo");
+        }
+    };
+    check("_sn=5..9", &ask("_sn=5..9").await, (5..=9).collect());
+    check("_sn=7", &ask("_sn=7").await, vec![7]);
+    let before = live.lock().unwrap().last().unwrap().0;
+    let newest3 = ask("_max=3").await;
+    let after = live.lock().unwrap().last().unwrap().0;
+    assert_eq!(newest3.len(), 3, "_max=3: {newest3:?}");
+    assert!(newest3[2].1 >= before && newest3[2].1 <= after + 1, "_max=3 ended at {} (live {before}..{after})", newest3[2].1);
+    check("_max=3", &newest3, (newest3[2].1 - 2..=newest3[2].1).collect());
+    check("_sn=10..20;_max=4", &ask("_sn=10..20;_max=4").await, (17..=20).collect());
+    let whole = ask("_sn=0..").await;
+    assert!(whole.len() as u64 >= before + 1, "_sn=0.. gave {} samples, the stream had {}", whole.len(), before + 1);
+    check("_sn=0..", &whole, (0..whole.len() as u64).collect());
+
+    // A late joiner with zenoh-ext's history and recovery: the newest 40, then live, unbroken.
+    let late: Arc<Mutex<Vec<u64>>> = Default::default();
+    let lt = late.clone();
+    let joined_at = live.lock().unwrap().last().unwrap().0;
+    let sub = session
+        .declare_subscriber(key.clone())
+        .history(HistoryConfig::default().max_samples(40).detect_late_publishers())
+        .recovery(RecoveryConfig::default().heartbeat())
+        .callback(move |s| {
+            if let Ok(x) = decode::<SouSample>(&s.payload().to_bytes()) {
+                lt.lock().unwrap().push(x.seq);
+            }
+        })
+        .await
+        .expect("an AdvancedSubscriber");
+    let missed = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let m = missed.clone();
+    let _miss = sub.sample_miss_listener().callback(move |x| { m.fetch_add(u64::from(x.nb()), std::sync::atomic::Ordering::Relaxed); }).await.unwrap();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let late = late.lock().unwrap().clone();
+    println!("advanced-publisher protocol on {key}: {} live, {} heartbeats, late joiner from seq {joined_at}: {} samples {:?}..{:?}", snapshot.len(), beats_now.len(), late.len(), late.first(), late.last());
+    assert!(late.len() > 40 + 50, "the late joiner got {} samples in 3 s at 50 Hz with a history of 40", late.len());
+    let first = late[0];
+    assert!(first + 40 > joined_at && first + 40 <= joined_at + 10, "the late joiner's history began at seq {first}; it joined at {joined_at} and asked for 40");
+    let breaks: Vec<(u64, u64)> = late.windows(2).filter(|w| w[1] != w[0] + 1).map(|w| (w[0], w[1])).take(5).collect();
+    assert!(breaks.is_empty(), "the late joiner's stream has breaks {breaks:?}");
+    assert_eq!(missed.load(std::sync::atomic::Ordering::Relaxed), 0, "misses reported to the late joiner");
+    drop(sub);
+    let _ = sim.interrupt(Duration::from_secs(10));
+    let (ok, _) = bridge.interrupt(Duration::from_secs(10));
+    assert!(ok, "bridge did not exit cleanly");
+}

@@ -520,9 +520,12 @@ async fn history_queries_over_a_stalled_link_never_stall_a_port() {
     queries_over_a_stalled_link(false).await;
 }
 
-/// The same with zenoh-ext's caches queried instead (`<key>/@adv/**`, as a recorder's recovery
-/// asks): zenoh-ext sends a cache's whole answer inside the cache's lock, and every put on that
-/// stream takes the lock, so a reply waiting on the stalled link holds up the port that puts.
+/// The same with the streams' caches queried instead (`<key>/@adv/**`, as zenoh-ext's recovery
+/// asks). zenoh-ext's own cache, which the bridge used until 2026-12-18, sent its whole answer
+/// inside a lock every put on that stream took, so a reply waiting on the stalled link held up the
+/// port that put (631–668 frames lost a unit with Zenoh's 5 s wait). The bridge now answers these
+/// itself with no lock held (publish.rs), and its port tasks run on Zenoh's transmit thread, where
+/// any wait of theirs would stop every port and every link's writer: this is the test of both.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cache_queries_over_a_stalled_link_never_stall_a_port() {
     queries_over_a_stalled_link(true).await;
@@ -616,13 +619,14 @@ async fn queries_over_a_stalled_link(cache: bool) {
 }
 
 /// What a third-party user with zenoh-ext's recovery (`AdvancedSubscriber`, `RecoveryConfig`) gets
-/// from the bridge's AdvancedPublisher caches (issue 2: "so subscribers can recover gaps"): every
+/// from the bridge's caches (issue 2: "so subscribers can recover gaps"; the bridge serves
+/// zenoh-ext's advanced-publisher protocol itself, publish.rs, so this is its compatibility test): every
 /// sample its congested link dropped, back, in order, with no miss reported. The link congests for
 /// real: the subscriber's session stops reading for 6 s (a callback holds its receive thread; its
 /// socket buffer is 64 KB) while the bridge, whose own send buffer is 64 KB too (`--config`), puts
 /// 2,400 samples/s with `CongestionControl::Drop`. A plain subscriber on the same session is the
-/// positive control: it must see the gap. And the recovery's cache replies, sent inside the
-/// cache's lock that every put takes, must not cost a frame between units and bridge.
+/// positive control: it must see the gap. And the recovery's cache replies, answered while the
+/// ports put on Zenoh's transmit thread, must not cost a frame between units and bridge.
 ///
 /// Recovery by `periodic_queries`, not `heartbeat()`: with `heartbeat()` zenoh-ext 1.10.2 reported
 /// 936–945 of the ~1,020 dropped samples missed in 3 runs of 3, although the cache held every one

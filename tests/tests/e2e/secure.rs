@@ -355,10 +355,10 @@ async fn roles_hold_for_every_identity() {
     let h = replies(&operator, &format!("mocap/{rig}/bridge/history/N0?epoch={e};from=0;to=5"), None, Duration::from_secs(2)).await;
     assert!(h.iter().all(|x| !matches!(x, Ok(b) if b == b"impostor")), "an impostor answered the history");
 
-    // ---- amplification: zenoh-ext caches are not readable by readers; history is paged ----------------
+    // ---- amplification: the streams' caches (@adv) are not readable by readers; history is paged ----
     let adv = format!("mocap/{rig}/sou/N0/@adv/**");
-    // The recorder too: it fills gaps from the history below, and a cache answers holding a lock the
-    // bridge's puts take. (That this key does answer where no ACL stands is shown by
+    // The recorder too: it fills gaps from the history below, and one cache query may be answered
+    // with up to 12,000 replies. (That this key does answer where no ACL stands is shown by
     // recorder.rs::cache_queries_over_a_stalled_link_never_stall_a_port.)
     for id in ["watch", "blender", "processor", "recorder"] {
         let r = replies(&sess[id], &adv, None, Duration::from_secs(2)).await;
