@@ -408,7 +408,7 @@ async fn the_streams_speak_zenoh_ext_advanced_publisher_protocol() {
     check("_max=3", &newest3, (newest3[2].1 - 2..=newest3[2].1).collect());
     check("_sn=10..20;_max=4", &ask("_sn=10..20;_max=4").await, (17..=20).collect());
     let whole = ask("_sn=0..").await;
-    assert!(whole.len() as u64 >= before + 1, "_sn=0.. gave {} samples, the stream had {}", whole.len(), before + 1);
+    assert!(whole.len() as u64 > before, "_sn=0.. gave {} samples, the stream had {}", whole.len(), before + 1);
     check("_sn=0..", &whole, (0..whole.len() as u64).collect());
 
     // A late joiner with zenoh-ext's history and recovery: the newest 40, then live, unbroken.
