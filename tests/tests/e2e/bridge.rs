@@ -295,11 +295,12 @@ fn thesis_regex(l: &str) -> bool {
 /// `<key>/@adv/pub/<zid>/<eid>/_` naming the samples' source; heartbeats there carrying a seq the
 /// stream reached; cache queries by `_sn` and `_max` answered exactly, on the stream's key, with
 /// each reply's `SourceInfo`; and a late-joining `AdvancedSubscriber` with history gets the newest
-/// samples and then the live ones, without a break or a miss.
+/// samples and then the live ones, without a break or a miss. (Recovery by an AdvancedSubscriber:
+/// recorder.rs, `an_advanced_subscriber_recovers_what_a_congested_link_dropped`.)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_streams_speak_zenoh_ext_advanced_publisher_protocol() {
     use zenoh::query::{ConsolidationMode, ReplyKeyExpr};
-    use zenoh_ext::{AdvancedSubscriberBuilderExt, HistoryConfig, RecoveryConfig};
+    use zenoh_ext::{AdvancedSubscriberBuilderExt, HistoryConfig};
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let (session, loc) = loopback_session().await;
@@ -411,14 +412,15 @@ async fn the_streams_speak_zenoh_ext_advanced_publisher_protocol() {
     assert!(whole.len() as u64 > before, "_sn=0.. gave {} samples, the stream had {}", whole.len(), before + 1);
     check("_sn=0..", &whole, (0..whole.len() as u64).collect());
 
-    // A late joiner with zenoh-ext's history and recovery: the newest 40, then live, unbroken.
+    // A late joiner with zenoh-ext's history (`_max`): the newest 40, then live, unbroken. History
+    // alone: with `recovery` or `detect_late_publishers` too, zenoh-ext 1.10.2 loses a source's
+    // pre-join history in about half of the runs, whoever publishes (FACTS.md, zenoh-ext late joiner).
     let late: Arc<Mutex<Vec<u64>>> = Default::default();
     let lt = late.clone();
     let joined_at = live.lock().unwrap().last().unwrap().0;
     let sub = session
         .declare_subscriber(key.clone())
-        .history(HistoryConfig::default().max_samples(40).detect_late_publishers())
-        .recovery(RecoveryConfig::default().heartbeat())
+        .history(HistoryConfig::default().max_samples(40))
         .callback(move |s| {
             if let Ok(x) = decode::<SouSample>(&s.payload().to_bytes()) {
                 lt.lock().unwrap().push(x.seq);
