@@ -109,7 +109,8 @@ pub fn declare(
     let next = Arc::new(AtomicU64::new(0));
     let cache = Cache { hub, kind, sou: sou.to_string(), key: key.clone(), id, window: settings.cache_samples.max(1) };
     let serving = settings.serve.spawn(cache.serve(queryable)).abort_handle();
-    let (n, period) = (next.clone(), settings.heartbeat);
+    // (A zero period would make `interval` panic.)
+    let (n, period) = (next.clone(), settings.heartbeat.max(Duration::from_millis(1)));
     let beating = settings
         .serve
         .spawn(async move {
