@@ -165,8 +165,17 @@ fn run_direct(
     let mut w = port.try_clone().unwrap();
     let mut lines = Vec::new();
     let mut sent = false;
-    for l in BufReader::new(port).split(b'\n') {
-        let Ok(l) = l else { break }; // EIO: the simulator exited
+    let mut reader = BufReader::new(port);
+    loop {
+        let mut l = Vec::new();
+        // EIO or EOF: the simulator exited. A line it had not finished when it stopped (its
+        // `--duration` ends mid-line now and then) is not a line: only terminated ones count.
+        match reader.read_until(b'\n', &mut l) {
+            Ok(_) if l.last() == Some(&b'\n') => {
+                l.pop();
+            }
+            _ => break,
+        }
         let l = String::from_utf8(l)
             .unwrap()
             .trim_end_matches('\r')
