@@ -107,7 +107,7 @@ pub fn declare(
     let token = session.liveliness().declare_token(adv.clone()).wait()?;
     let beat = session.declare_publisher(adv).wait()?;
     let next = Arc::new(AtomicU64::new(0));
-    let cache = Cache { hub, kind, sou: sou.to_string(), key: key.clone(), id, window: settings.cache_samples.max(1) };
+    let cache = Cache { hub, kind, sou: sou.to_string(), key: publisher.key_expr().clone(), id, window: settings.cache_samples.max(1) };
     let serving = settings.serve.spawn(cache.serve(queryable)).abort_handle();
     // (A zero period would make `interval` panic.)
     let (n, period) = (next.clone(), settings.heartbeat.max(Duration::from_millis(1)));
@@ -159,7 +159,8 @@ struct Cache {
     hub: Arc<Hub>,
     kind: StreamKind,
     sou: String,
-    key: String,
+    /// The stream's key, which replies carry (validated once, not per reply).
+    key: zenoh::key_expr::KeyExpr<'static>,
     id: EntityGlobalId,
     window: usize,
 }
