@@ -4,6 +4,7 @@
 //! A binary's `main` is: parse its args (flattening [`ZenohArgs`]), call [`init_tracing`], open the
 //! session with [`ZenohArgs::open`], and hand a [`shutdown_token`] to its library's `run`.
 
+pub mod one_node;
 pub mod ratelimit;
 
 use std::path::PathBuf;
