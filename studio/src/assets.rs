@@ -1,8 +1,11 @@
 //! The page and everything it loads, embedded in the binary (the studio works with no internet).
 
+/// The page itself (its inline import map is allowed by hash in the Content Security Policy).
+pub const INDEX_HTML: &str = include_str!("../web/index.html");
+
 /// (URL path, content type, bytes).
 pub const ASSETS: &[(&str, &str, &[u8])] = &[
-    ("/", "text/html; charset=utf-8", include_bytes!("../web/index.html")),
+    ("/", "text/html; charset=utf-8", INDEX_HTML.as_bytes()),
     ("/style.css", "text/css; charset=utf-8", include_bytes!("../web/style.css")),
     ("/app.js", "text/javascript; charset=utf-8", include_bytes!("../web/app.js")),
     ("/skeleton.js", "text/javascript; charset=utf-8", include_bytes!("../web/skeleton.js")),

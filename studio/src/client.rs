@@ -4,7 +4,10 @@
 //! Nothing here can hold up the node or another browser: the feeds are `watch` channels (only the
 //! latest value is kept), replies go through a small bounded queue that drops when full, a send that
 //! does not complete within [`SEND_TIMEOUT`] closes this connection, and at most [`MAX_IN_FLIGHT`]
-//! commands per browser run at once.
+//! commands per browser run at once. Control commands are rate-limited per connection and for all
+//! of them together, `reset all` and `tpose` at most once a second per rig ([`crate::limit`]); any
+//! message beyond the connection's message rate is answered with an error and not acted on; a
+//! browser that sends nothing for `idle_timeout` (the page pings every 2 s) is closed.
 //!
 //! A page may ask for flow control (`flow`, then `ack` as it handles messages): then at most that
 //! many messages are in flight, so a page that renders slowly sees the newest frame, not a backlog
@@ -24,6 +27,7 @@ use tokio::sync::{mpsc, watch, Semaphore};
 
 use crate::command::{self, Command, Refused};
 use crate::hub::{Feeds, Frame, Hub};
+use crate::limit::{Bucket, Permit};
 
 pub const SEND_TIMEOUT: Duration = Duration::from_secs(10);
 pub const REPLY_QUEUE: usize = 32;
@@ -49,7 +53,8 @@ fn queue(hub: &Hub, out: &mpsc::Sender<String>, msg: String) {
 }
 
 /// Serves one browser until it leaves, stops reading, or the studio stops.
-pub async fn serve(hub: Arc<Hub>, socket: WebSocket, rig: Option<String>) {
+pub async fn serve(hub: Arc<Hub>, socket: WebSocket, rig: Option<String>, from: std::net::IpAddr, permit: Permit) {
+    let _permit = permit;
     hub.stats.lock().unwrap_or_else(|p| p.into_inner()).clients += 1;
     let (mut sink, stream) = socket.split();
     let (out_tx, out_rx) = mpsc::channel::<String>(REPLY_QUEUE);
@@ -68,7 +73,7 @@ pub async fn serve(hub: Arc<Hub>, socket: WebSocket, rig: Option<String>) {
         queue(&hub, &out_tx, error_msg(None, &format!("no rig {r:?} publishes here (known: {:?})", hub.rigs())));
     }
     let (flow_tx, flow_rx) = watch::channel(Flow::default());
-    let reader = tokio::spawn(read(hub.clone(), stream, out_tx, rig_tx, flow_tx));
+    let reader = tokio::spawn(read(hub.clone(), stream, out_tx, rig_tx, flow_tx, from));
     write(&hub, &mut sink, out_rx, rig_rx, flow_rx).await;
     reader.abort();
     let _ = sink.close().await;
@@ -244,10 +249,35 @@ async fn read(
     out: mpsc::Sender<String>,
     rig_tx: watch::Sender<Option<String>>,
     flow_tx: watch::Sender<Flow>,
+    from: std::net::IpAddr,
 ) {
     let in_flight = Arc::new(Semaphore::new(MAX_IN_FLIGHT));
     let bad = |hub: &Hub| hub.stats.lock().unwrap_or_else(|p| p.into_inner()).bad_messages += 1;
-    while let Some(m) = stream.next().await {
+    let limits = hub.guard.limits.clone();
+    let mut commands = Bucket::new(limits.commands_per_s, limits.command_burst);
+    let mut messages = Bucket::new(limits.messages_per_s, limits.message_burst);
+    let mut noted: Option<Instant> = None;
+    loop {
+        let m = match tokio::time::timeout(limits.idle_timeout, stream.next()).await {
+            Ok(Some(m)) => m,
+            Ok(None) => break,
+            Err(_) => {
+                tracing::info!("a browser at {from} sent nothing for {:?}: its connection is closed", limits.idle_timeout);
+                break;
+            }
+        };
+        if !matches!(m, Ok(Message::Close(_)) | Err(_)) {
+            let now = Instant::now();
+            if messages.take(now).is_err() {
+                hub.guard.message_refused();
+                // One error a second, not one per flooded message.
+                if noted.is_none_or(|t| now.duration_since(t) >= Duration::from_secs(1)) {
+                    noted = Some(now);
+                    queue(&hub, &out, error_msg(None, &format!("too many messages (at most {} a second): ignored", limits.messages_per_s)));
+                }
+                continue;
+            }
+        }
         let text = match m {
             Ok(Message::Text(t)) => t,
             Ok(Message::Binary(b)) => {
@@ -295,6 +325,12 @@ async fn read(
                 }
             }
             _ => {
+                let rig = cmd.rig().map(str::to_string).or_else(|| rig_tx.borrow().clone());
+                if let Err(why) = hub.guard.command(&mut commands, &cmd, rig.as_deref(), from) {
+                    queue(&hub, &out, json!({"type": "reply", "id": cmd.id(), "cmd": cmd.name(), "rig": rig, "ok": false,
+                        "error": why, "replies": []}).to_string());
+                    continue;
+                }
                 let Ok(permit) = in_flight.clone().try_acquire_owned() else {
                     queue(&hub, &out, error_msg(cmd.id(), &format!("{} commands already waiting for replies; try again", MAX_IN_FLIGHT)));
                     continue;

@@ -14,7 +14,10 @@
 //! | `{"cmd":"ack","n":N}` | — (the page has handled the first N messages of this connection) |
 //!
 //! Every message may carry `"id"` (a number), echoed in its reply. Control keys are always exact
-//! (never wildcards): the names come from the status replies.
+//! (never wildcards): the names come from the status replies, each checked as an id and against
+//! the key it came on ([`crate::hub`]). A command answered by two nodes on one exact key is
+//! reported as failed ("two nodes answer KEY"): the studio cannot tell which answer is the
+//! recorder's or processor's own. Reply bodies reach the page bounded ([`crate::status::bounded_reply`]).
 
 use std::sync::Arc;
 
@@ -23,6 +26,7 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 
 use crate::hub::{query_all, Hub};
+use crate::status;
 
 /// Largest text message a browser may send (bytes).
 pub const MAX_MESSAGE: usize = 4096;
@@ -82,7 +86,7 @@ impl Command {
         }
     }
 
-    fn rig(&self) -> Option<&str> {
+    pub fn rig(&self) -> Option<&str> {
         match self {
             Command::Tpose { rig, .. }
             | Command::Reset { rig, .. }
@@ -208,22 +212,35 @@ pub async fn execute(hub: &Arc<Hub>, cmd: &Command, browser_rig: Option<&str>) -
     let mut all_ok = true;
     let mut missing = Vec::new();
     let answers = futures::future::join_all(
-        targets.iter().map(|k| query_all(&hub.session, k, Some(&payload), hub.config.command_timeout)),
+        targets.iter().map(|k| query_all(&hub.session, k, Some(&payload), hub.config.command_timeout, status::MAX_COMMAND_REPLY)),
     )
     .await;
+    let mut doubled = Vec::new();
     for (key, answers) in targets.iter().zip(answers) {
         if answers.is_empty() {
             all_ok = false;
             missing.push(key.clone());
         }
-        for (ok, body) in answers {
+        if answers.len() > 1 {
+            // One name, one node: two answers on one exact key mean two nodes hold the name.
+            all_ok = false;
+            doubled.push(format!("{} nodes answer {key}", answers.len()));
+        }
+        for a in answers {
+            let (ok, body) = match status::bounded_reply(&a.bytes) {
+                Ok(body) => (a.ok, body),
+                Err(e) => (false, json!({ "ok": false, "error": format!("reply refused: {e}") })),
+            };
             // Some nodes answer a refusal with a success reply carrying "ok": false.
             let ok = ok && body.get("ok").and_then(Value::as_bool).unwrap_or(true);
             all_ok &= ok;
             replies.push(json!({"key": key, "ok": ok, "body": body}));
         }
     }
-    let error = (!missing.is_empty()).then(|| format!("no answer within {:?} on {}", hub.config.command_timeout, missing.join(", ")));
+    let error = (!doubled.is_empty()).then(|| {
+        format!("{} (one name, one node): refusing to treat either answer as the node's; stop the duplicate", doubled.join("; "))
+    });
+    let error = error.or_else(|| (!missing.is_empty()).then(|| format!("no answer within {:?} on {}", hub.config.command_timeout, missing.join(", "))));
     let error = error.or_else(|| {
         (!all_ok).then(|| {
             replies

@@ -4,6 +4,14 @@
 //! `watch` channel: they never wait for a browser. Each rig has two feeds, the latest pose frame and
 //! the latest panel, which every client reads at its own pace (a slow client skips frames; nothing
 //! queues). The panel is built at most `panel_hz` times a second, and only while a client watches.
+//!
+//! Bounds, against mistaken and hostile peers alike: a rig exists only while a bridge says so (a
+//! unit's liveliness token `mocap/<rig>/alive/<SOU>`, or a reply to `mocap/<rig>/bridge/status`;
+//! `--rig` is always there), expires [`RIG_EXPIRE`] after the last of both went, and at most
+//! [`MAX_RIGS`] exist; samples and frames of other rigs are dropped. Per rig at most [`MAX_UNITS`]
+//! units, SOU ids checked and equal to their key's. Status replies are parsed into typed views
+//! ([`crate::status`]); names taken from them become part of a key only after the id check, and
+//! only when the key they came on covers that name's exact key.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::net::SocketAddr;
@@ -11,17 +19,33 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use mocap_body::rotation::{from_orientation, Rot};
+use mocap_node::ratelimit::Every;
 use mocap_wire::{decode, keys, PoseFrame, SouSample};
 use serde_json::{json, Value};
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
+use zenoh::key_expr::KeyExpr;
 use zenoh::sample::SampleKind;
 
+use crate::status::{self, BridgeStatus, Malformed, ProcessorStatus, RecorderStatus};
 use crate::StudioConfig;
 
-/// Most rigs and units a studio keeps (hostile or mistaken publishers cannot grow it without bound).
-pub const MAX_RIGS: usize = 64;
-pub const MAX_UNITS: usize = 256;
+/// Most rigs a studio keeps, and units per rig (hostile or mistaken peers cannot grow it without bound).
+pub const MAX_RIGS: usize = 32;
+pub const MAX_UNITS: usize = 64;
+/// A rig whose units' tokens all went and whose bridge stopped answering is forgotten after this.
+pub const RIG_EXPIRE: Duration = Duration::from_secs(30);
+/// How often `mocap/*/bridge/status` is asked, to find rigs that have no unit online yet.
+pub const DISCOVER_EVERY: Duration = Duration::from_secs(5);
+/// Most malformed-reply notes a rig's panel lists, and how long one stays.
+pub const MAX_MALFORMED: usize = 8;
+pub const MALFORMED_SHOWN: Duration = Duration::from_secs(10);
+/// Most pose arrivals kept for the rate shown (2 s of them at up to ~2 kHz).
+const MAX_POSE_COUNT: usize = 4096;
+/// Most replies read from one query.
+pub const MAX_REPLIES: usize = 64;
+/// Warnings a peer can trigger are logged at most once per this window.
+pub const WARN_EVERY: Duration = Duration::from_secs(5);
 /// Pose frames older than this hand the 3D view to the units' own orientations.
 pub const POSE_STALE: Duration = Duration::from_secs(1);
 /// Angular speed above which a sensor's row lights up (°/s).
@@ -88,12 +112,18 @@ impl Unit {
     }
 }
 
-/// A status queryable's last answers.
-#[derive(Default, Clone)]
-struct Polled {
-    replies: Vec<Value>,
+/// A status queryable's last answers, parsed.
+#[derive(Clone)]
+struct Polled<T> {
+    replies: Vec<T>,
     /// `status` (the status key answered) or `control` (the `status` command on the control key).
     via: &'static str,
+}
+
+impl<T> Default for Polled<T> {
+    fn default() -> Self {
+        Polled { replies: Vec::new(), via: "status" }
+    }
 }
 
 struct Rig {
@@ -102,9 +132,15 @@ struct Rig {
     pose_count: VecDeque<Instant>,
     sou_dirty: bool,
     sou_t_us: u64,
-    bridge: Option<(Instant, Value)>,
-    recorders: Polled,
-    processors: Polled,
+    bridge: Option<(Instant, BridgeStatus)>,
+    recorders: Polled<RecorderStatus>,
+    processors: Polled<ProcessorStatus>,
+    /// Replies refused lately, shown as "malformed status from KEY".
+    malformed: VecDeque<(Instant, Malformed)>,
+    /// `--rig`: never expires.
+    pinned: bool,
+    /// Last time a bridge said this rig exists (a unit's token appeared, its status answered).
+    evidence_at: Instant,
     /// Bridge clock − this machine's clock (µs), from the bridge's status replies.
     clock_offset_us: Option<i64>,
     best_rtt_us: u64,
@@ -115,7 +151,7 @@ struct Rig {
 }
 
 impl Rig {
-    fn new() -> Rig {
+    fn new(pinned: bool) -> Rig {
         Rig {
             units: BTreeMap::new(),
             pose_at: None,
@@ -125,6 +161,9 @@ impl Rig {
             bridge: None,
             recorders: Polled::default(),
             processors: Polled::default(),
+            malformed: VecDeque::new(),
+            pinned,
+            evidence_at: Instant::now(),
             clock_offset_us: None,
             best_rtt_us: u64::MAX,
             undecodable: 0,
@@ -136,6 +175,19 @@ impl Rig {
 
     fn pose_fresh(&self, now: Instant) -> bool {
         self.pose_at.is_some_and(|t| now.duration_since(t) < POSE_STALE)
+    }
+
+    /// Whether a bridge still says this rig exists.
+    fn live(&self, now: Instant, expire: Duration) -> bool {
+        self.pinned || self.units.values().any(|u| u.alive == Some(true)) || now.duration_since(self.evidence_at) < expire
+    }
+
+    fn note_malformed(&mut self, m: Malformed, now: Instant) {
+        self.malformed.retain(|(t, x)| now.duration_since(*t) < MALFORMED_SHOWN && *x != m);
+        if self.malformed.len() >= MAX_MALFORMED {
+            self.malformed.pop_front();
+        }
+        self.malformed.push_back((now, m));
     }
 }
 
@@ -151,6 +203,10 @@ pub struct Stats {
     pub clients: u64,
     pub clients_closed_slow: u64,
     pub bad_messages: u64,
+    /// Samples, frames and tokens of rigs no bridge has announced (dropped).
+    pub unknown_rig: u64,
+    /// Status replies refused (malformed, oversized, a name that is no id or not its key's).
+    pub malformed: u64,
 }
 
 pub struct Hub {
@@ -162,6 +218,11 @@ pub struct Hub {
     started: Instant,
     rigs: Mutex<BTreeMap<String, Rig>>,
     pub stats: Mutex<Stats>,
+    /// Connection, WebSocket, token and command limits of the HTTP side.
+    pub guard: crate::limit::Guard,
+    warn_malformed: Every,
+    warn_unknown_rig: Every,
+    warn_rigs_full: Every,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -190,6 +251,7 @@ fn rig_of_pose(key: &str) -> Option<&str> {
 impl Hub {
     pub fn new(config: StudioConfig, session: zenoh::Session, addr: SocketAddr, shutdown: CancellationToken) -> Arc<Hub> {
         let body_json = config.body.to_json();
+        let config_copy = config.limits.clone();
         let hub = Hub {
             config,
             session,
@@ -199,9 +261,13 @@ impl Hub {
             started: Instant::now(),
             rigs: Mutex::new(BTreeMap::new()),
             stats: Mutex::new(Stats::default()),
+            guard: crate::limit::Guard::new(config_copy),
+            warn_malformed: Every::new(WARN_EVERY),
+            warn_unknown_rig: Every::new(WARN_EVERY),
+            warn_rigs_full: Every::new(WARN_EVERY),
         };
         if let Some(r) = hub.config.rig.clone() {
-            lock(&hub.rigs).insert(r, Rig::new());
+            lock(&hub.rigs).insert(r, Rig::new(true));
         }
         Arc::new(hub)
     }
@@ -230,43 +296,83 @@ impl Hub {
     }
 
     /// The processors whose last status says they publish `mocap/<rig>/pose`, and all of them.
+    /// Every name passed the id check ([`crate::status`]).
     pub fn processors(&self, rig: &str) -> (Vec<String>, Vec<String>) {
         let g = lock(&self.rigs);
         let Some(r) = g.get(rig) else { return (Vec::new(), Vec::new()) };
         let prefix = keys::rig_prefix(rig);
-        let mut pose = Vec::new();
-        let mut all = Vec::new();
-        for p in &r.processors.replies {
-            if let Some(n) = p["name"].as_str() {
-                all.push(n.to_string());
-                if p["output"].as_str() == Some(prefix.as_str()) {
-                    pose.push(n.to_string());
-                }
-            }
-        }
+        let all = r.processors.replies.iter().map(|p| p.name.clone()).collect();
+        let pose = r.processors.replies.iter().filter(|p| p.output.as_deref() == Some(prefix.as_str())).map(|p| p.name.clone()).collect();
         (pose, all)
     }
 
-    /// The names of the recorders that answered the last status poll.
+    /// The names of the recorders that answered the last status poll (each passed the id check).
     pub fn recorders(&self, rig: &str) -> Vec<String> {
         let g = lock(&self.rigs);
-        g.get(rig)
-            .map(|r| r.recorders.replies.iter().filter_map(|v| v["recorder"].as_str().map(str::to_string)).collect())
-            .unwrap_or_default()
+        g.get(rig).map(|r| r.recorders.replies.iter().map(|v| v.recorder.clone()).collect()).unwrap_or_default()
     }
 
+    /// Runs `f` on a rig a bridge has announced; samples of other rigs are counted and dropped.
     fn with_rig<R>(&self, rig: &str, f: impl FnOnce(&mut Rig) -> R) -> Option<R> {
+        let mut g = lock(&self.rigs);
+        match g.get_mut(rig) {
+            Some(r) => Some(f(r)),
+            None => {
+                drop(g);
+                lock(&self.stats).unknown_rig += 1;
+                if let Some(n) = self.warn_unknown_rig.admit() {
+                    let shown: String = rig.chars().take(64).filter(|c| !c.is_control()).collect();
+                    tracing::debug!("data for rig {shown:?}, which no bridge has announced: dropped (+{n} more)");
+                }
+                None
+            }
+        }
+    }
+
+    /// A bridge says `rig` exists: creates it (within [`MAX_RIGS`]) and runs `f` on it.
+    fn announce_rig<R>(&self, rig: &str, f: impl FnOnce(&mut Rig) -> R) -> Option<R> {
         if keys::check_chunk("rig", rig).is_err() {
             return None;
         }
         let mut g = lock(&self.rigs);
         if !g.contains_key(rig) {
             if g.len() >= MAX_RIGS {
+                drop(g);
+                if let Some(n) = self.warn_rigs_full.admit() {
+                    tracing::warn!("rig {rig:?} announced, but {MAX_RIGS} rigs are known already: ignored (+{n} more)");
+                }
                 return None;
             }
-            g.insert(rig.to_string(), Rig::new());
+            tracing::info!("rig {rig:?} appeared");
+            g.insert(rig.to_string(), Rig::new(false));
         }
-        g.get_mut(rig).map(f)
+        let r = g.get_mut(rig)?;
+        r.evidence_at = Instant::now();
+        Some(f(r))
+    }
+
+    /// Forgets rigs no bridge speaks for any more (never `--rig`, never one a browser could still use).
+    fn expire_rigs(&self, now: Instant) {
+        let expire = self.config.rig_expire;
+        let mut g = lock(&self.rigs);
+        g.retain(|name, r| {
+            let keep = r.live(now, expire);
+            if !keep {
+                tracing::info!("rig {name:?} went (no unit token and no bridge status for {expire:?})");
+            }
+            keep
+        });
+    }
+
+    fn malformed(&self, rig: &str, m: Malformed) {
+        lock(&self.stats).malformed += 1;
+        if let Some(n) = self.warn_malformed.admit() {
+            tracing::warn!("malformed status from {}: {} (+{n} more since the last such warning)", m.key, m.error);
+        }
+        let now = Instant::now();
+        if let Some(r) = lock(&self.rigs).get_mut(rig) {
+            r.note_malformed(m, now);
+        }
     }
 
     fn second(&self, now: Instant) -> u64 {
@@ -275,10 +381,17 @@ impl Hub {
 
     /// A sample on `mocap/<rig>/sou/<SOU>`.
     pub fn on_sou(&self, key: &str, payload: &[u8]) {
-        let Some((rig, _)) = rig_and_leaf(key, "sou") else { return };
+        let Some((rig, leaf)) = rig_and_leaf(key, "sou") else { return };
         let now = Instant::now();
         let sec = self.second(now);
-        let decoded = decode::<SouSample>(payload);
+        // A sample must name the SOU of its key, and that must be an id (it becomes a key and a row).
+        let decoded = decode::<SouSample>(payload).map_err(|e| e.to_string()).and_then(|s| {
+            keys::check_sou(&s.sou)?;
+            if s.sou != leaf {
+                return Err(format!("the sample names SOU {:?}", s.sou));
+            }
+            Ok(s)
+        });
         self.with_rig(rig, |r| {
             let s = match decoded {
                 Ok(s) => s,
@@ -362,6 +475,9 @@ impl Hub {
                 }
             };
             r.pose_at = Some(arrived);
+            if r.pose_count.len() >= MAX_POSE_COUNT {
+                r.pose_count.pop_front();
+            }
             r.pose_count.push_back(arrived);
             while r.pose_count.front().is_some_and(|t| arrived.duration_since(*t) > Duration::from_secs(2)) {
                 r.pose_count.pop_front();
@@ -377,10 +493,10 @@ impl Hub {
     /// A liveliness token of `mocap/<rig>/alive/<SOU>` appeared or went.
     pub fn on_alive(&self, key: &str, kind: SampleKind) {
         let Some((rig, sou)) = rig_and_leaf(key, "alive") else { return };
-        if sou.is_empty() || sou.len() > mocap_wire::sample::MAX_SOU_ID || !sou.bytes().all(|b| b.is_ascii_alphanumeric()) {
+        if keys::check_sou(sou).is_err() {
             return;
         }
-        self.with_rig(rig, |r| {
+        let update = |r: &mut Rig| {
             if !r.units.contains_key(sou) && r.units.len() >= MAX_UNITS {
                 return;
             }
@@ -390,7 +506,13 @@ impl Hub {
                 u.drops += 1;
             }
             u.alive = Some(alive);
-        });
+        };
+        // A unit's token coming is a bridge announcing its rig; one going only updates a known rig.
+        if kind == SampleKind::Put {
+            self.announce_rig(rig, update);
+        } else {
+            self.with_rig(rig, update);
+        }
     }
 
     /// When no processor publishes, the 3D view shows each unit's own orientation (world rotations).
@@ -414,23 +536,12 @@ impl Hub {
 
     fn panel(&self, rig: &str, r: &Rig, rigs: &[String], now: Instant) -> Value {
         let sec = self.second(now);
-        let status = r.bridge.as_ref().map(|(_, v)| v);
-        let find = |list: &str, field: &str, sou: &str| -> Option<Value> {
-            status?[list].as_array()?.iter().find(|p| p[field].as_str() == Some(sou)).cloned()
-        };
+        let status = r.bridge.as_ref().map(|(_, s)| s);
         let mut expected: Vec<String> = self.config.body.sou_ids();
-        for s in r.units.keys() {
-            if !expected.contains(s) {
+        let seen = r.units.keys().chain(status.into_iter().flat_map(|s| s.sous.iter().map(|x| &x.sou)));
+        for s in seen {
+            if !expected.contains(s) && expected.len() < MAX_UNITS {
                 expected.push(s.clone());
-            }
-        }
-        if let Some(st) = status {
-            for s in st["sous"].as_array().into_iter().flatten() {
-                if let Some(id) = s["sou"].as_str() {
-                    if !expected.iter().any(|e| e == id) && expected.len() < MAX_UNITS {
-                        expected.push(id.to_string());
-                    }
-                }
             }
         }
         expected.sort();
@@ -445,15 +556,14 @@ impl Hub {
             let hist: Vec<u32> = (1..=HISTORY_S as u64).rev().map(|back| if sec >= back { count_at(sec - back) } else { 0 }).collect();
             let window = RATE_WINDOW_S.min(sec as usize).max(1);
             let rate = hist[HISTORY_S - window..].iter().sum::<u32>() as f64 / window as f64;
-            let bridge_sou = find("sous", "sou", sou);
-            let port = find("ports", "sou", sou);
-            let fusion: Vec<Value> = bridge_sou.as_ref().and_then(|b| b["sensors"].as_array().cloned()).unwrap_or_default();
+            let bridge_sou = status.and_then(|s| s.sou(sou));
+            let port = status.and_then(|s| s.port_of(sou));
             let sensors: Vec<Value> = (0..2)
                 .map(|k| {
                     let node = mocap_body::node_id(sou, k);
                     let n = u.map(|u| &u.nodes[k]);
                     let moving = n.and_then(|n| n.moved_at).is_some_and(|t| now.duration_since(t) < Duration::from_millis(400));
-                    let f = fusion.iter().find(|f| f["node"].as_str() == Some(node.as_str())).cloned();
+                    let f = bridge_sou.and_then(|b| b.sensors.iter().find(|f| f.node == node));
                     json!({"node": node, "present": n.is_some_and(|n| n.q.is_some()), "moving": moving,
                         "speed_dps": n.map(|n| (n.speed_dps * 10.0).round() / 10.0), "fusion": f})
                 })
@@ -465,24 +575,16 @@ impl Hub {
                 "age_ms": u.and_then(|u| u.last_rx).map(|t| now.duration_since(t).as_millis() as u64),
                 "epoch": u.map(|u| u.epoch), "last_seq": u.and_then(|u| u.last_seq),
                 "in_body": self.config.body.sou_ids().contains(sou),
-                "bridge": bridge_sou.map(|b| json!({"lines_per_s": b["lines_per_s"], "device_seq_gaps": b["device_seq_gaps"], "history": b["history"], "port": b["port"]})),
-                "port": port.map(|p| json!({"path": p["path"], "state": p["state"], "opens": p["opens"], "rejected": p["rejected"],
-                    "rejected_total": p["rejected_total"], "last_error": p["last_error"], "last_diagnostic": p["last_diagnostic"]})),
+                "bridge": bridge_sou.map(|b| json!({"lines_per_s": b.lines_per_s, "device_seq_gaps": b.device_seq_gaps, "history": b.history, "port": b.port})),
+                "port": port,
                 "sensors": sensors,
             }));
         }
-        let stray_ports: Vec<Value> = status
-            .and_then(|s| s["ports"].as_array())
-            .into_iter()
-            .flatten()
-            .filter(|p| p["sou"].is_null())
-            .map(|p| json!({"path": p["path"], "state": p["state"], "opens": p["opens"], "rejected": p["rejected"],
-                "rejected_total": p["rejected_total"], "last_error": p["last_error"]}))
-            .collect();
+        let stray_ports: Vec<&status::PortStatus> = status.into_iter().flat_map(|s| s.ports.iter()).filter(|p| p.sou.is_none()).collect();
         let bridge = r.bridge.as_ref().map(|(at, s)| {
-            json!({"age_s": now.duration_since(*at).as_secs_f64().round(), "epoch": s["epoch"], "uptime_s": s["uptime_s"],
-                "published": s["published"], "publish_overflow": s["publish_overflow"], "log_errors": s["log_errors"],
-                "versions": s["versions"]})
+            json!({"age_s": now.duration_since(*at).as_secs_f64().round(), "epoch": s.epoch, "uptime_s": s.uptime_s,
+                "published": s.published, "publish_overflow": s.publish_overflow, "log_errors": s.log_errors,
+                "versions": s.versions})
         });
         let now_us = unix_us();
         let recorders: Vec<Value> = r
@@ -490,12 +592,11 @@ impl Hub {
             .replies
             .iter()
             .map(|v| {
-                let streams = v["streams"].as_array().cloned().unwrap_or_default();
-                let total = |f: &str| streams.iter().filter_map(|s| s[f].as_u64()).sum::<u64>();
-                let duration = v["start_utc"].as_str().and_then(parse_utc_us).map(|s| now_us.saturating_sub(s) as f64 / 1e6);
-                json!({"name": v["recorder"], "recording": v["recording"], "session": v["session"], "dir": v["dir"],
-                    "duration_s": duration, "received": total("received"), "recovered": total("recovered"), "lost": total("lost"),
-                    "annotations": v["annotations"], "via": r.recorders.via})
+                // Both clocks are Unix µs; a recorder on another machine may be off by its clock's error.
+                let duration = v.start_us.filter(|_| v.recording).map(|s| now_us.saturating_sub(s) as f64 / 1e6);
+                json!({"name": v.recorder, "recording": v.recording, "session": v.session, "dir": v.dir,
+                    "duration_s": duration, "received": v.received, "recovered": v.recovered, "lost": v.lost,
+                    "annotations": v.annotations, "via": r.recorders.via})
             })
             .collect();
         let prefix = keys::rig_prefix(rig);
@@ -504,16 +605,18 @@ impl Hub {
             .replies
             .iter()
             .map(|v| {
-                json!({"name": v["name"], "input": v["input"], "output": v["output"], "frames": v["frames"],
-                    "calibrated": v["calibrated"], "collecting_tpose": v["collecting_tpose"],
-                    "publishes_pose": v["output"].as_str() == Some(prefix.as_str()), "via": r.processors.via})
+                json!({"name": v.name, "input": v.input, "output": v.output, "frames": v.frames,
+                    "calibrated": v.calibrated, "collecting_tpose": v.collecting_tpose,
+                    "publishes_pose": v.output.as_deref() == Some(prefix.as_str()), "via": r.processors.via})
             })
             .collect();
-        let pose_hz = r.pose_count.len() as f64 / 2.0;
+        let malformed: Vec<&Malformed> =
+            r.malformed.iter().filter(|(t, _)| now.duration_since(*t) < MALFORMED_SHOWN).map(|(_, m)| m).collect();
+        let pose_hz = r.pose_count.iter().filter(|t| now.duration_since(**t) <= Duration::from_secs(2)).count() as f64 / 2.0;
         json!({
             "type": "panel", "rig": rig, "rigs": rigs, "now_us": now_us,
             "online": online, "expected": expected.len(), "units": units, "ports": stray_ports,
-            "bridge": bridge, "recorders": recorders, "processors": processors,
+            "bridge": bridge, "recorders": recorders, "processors": processors, "malformed": malformed,
             "view": {"source": if r.pose_fresh(now) { "pose" } else if r.units.values().any(|u| u.nodes.iter().any(|n| n.q.is_some())) { "sou" } else { "none" },
                      "pose_hz": pose_hz},
             "clock_offset_ms": r.clock_offset_us.map(|o| o as f64 / 1000.0),
@@ -542,16 +645,42 @@ impl Hub {
     /// One poll of a rig's status queryables.
     async fn poll(self: &Arc<Hub>, rig: String) {
         let t0 = unix_us();
-        let bridge = query_all(&self.session, &keys::bridge_status(&rig), None, Duration::from_secs(2)).await;
+        let bridge_key = keys::bridge_status(&rig);
+        let bridge = query_all(&self.session, &bridge_key, None, Duration::from_secs(2), status::MAX_BRIDGE_STATUS).await;
         let t1 = unix_us();
         let prefix = keys::rig_prefix(&rig);
-        let (rs, rc) = (keys::recorder_status(&rig, "*"), keys::recorder_control(&rig, "*"));
-        let (ps, pc) = (keys::processor_status(&prefix, "*"), keys::processor_control(&prefix, "*"));
-        let (recorders, processors) = tokio::join!(poll_status(&self.session, &rs, &rc), poll_status(&self.session, &ps, &pc));
+        let recorders = self.poll_nodes(
+            &rig,
+            |n| keys::recorder_status(&rig, n),
+            |n| keys::recorder_control(&rig, n),
+            RecorderStatus::parse,
+            |s| &s.recorder,
+        );
+        let processors = self.poll_nodes(
+            &rig,
+            |n| keys::processor_status(&prefix, n),
+            |n| keys::processor_control(&prefix, n),
+            ProcessorStatus::parse,
+            |s| &s.name,
+        );
+        let (recorders, processors) = tokio::join!(recorders, processors);
+        let mut found = None;
+        for a in bridge.into_iter().filter(|a| a.ok) {
+            let key = a.key.as_deref().unwrap_or(&bridge_key);
+            match BridgeStatus::parse(&a.bytes, &rig) {
+                Ok(_) if found.is_some() => self.malformed(
+                    &rig,
+                    Malformed::new(key, format!("a second bridge answers {bridge_key} (one name, one node): its status is ignored")),
+                ),
+                Ok(s) => found = Some(s),
+                Err(e) => self.malformed(&rig, Malformed::new(key, e)),
+            }
+        }
         let now = Instant::now();
-        self.with_rig(&rig, |r| {
-            if let Some(v) = bridge.into_iter().find_map(|(ok, v)| ok.then_some(v)) {
-                if let Some(b_now) = v["now_us"].as_u64() {
+        let announced = found.is_some();
+        let update = |r: &mut Rig| {
+            if let Some(v) = found {
+                if let Some(b_now) = v.now_us {
                     let rtt = t1.saturating_sub(t0);
                     // The fastest round trip bounds the error best; an old estimate yields slowly.
                     if rtt <= r.best_rtt_us.saturating_add(2_000) {
@@ -570,32 +699,103 @@ impl Hub {
             r.recorders = recorders;
             r.processors = processors;
             r.polling = false;
-        });
+        };
+        if announced {
+            self.announce_rig(&rig, update);
+        } else {
+            self.with_rig(&rig, update);
+        }
+    }
+
+    /// Polls one kind of node of a rig: the status key first, else the `status` command on the
+    /// control key (nodes without a status key). A reply is kept only when it parses, its name is an
+    /// id, the key it came on covers that name's exact key, and no other reply has the same name.
+    async fn poll_nodes<T>(
+        &self,
+        rig: &str,
+        status_key: impl Fn(&str) -> String,
+        control_key: impl Fn(&str) -> String,
+        parse: fn(&[u8]) -> Result<T, String>,
+        name: fn(&T) -> &String,
+    ) -> Polled<T> {
+        let mut via = "status";
+        let mut asked = status_key("*");
+        let mut answers = query_all(&self.session, &asked, None, Duration::from_secs(2), status::MAX_NODE_STATUS).await;
+        if answers.iter().all(|a| !a.ok) {
+            via = "control";
+            asked = control_key("*");
+            answers = query_all(&self.session, &asked, Some("status"), Duration::from_secs(2), status::MAX_NODE_STATUS).await;
+        }
+        let exact = |n: &str| if via == "status" { status_key(n) } else { control_key(n) };
+        let mut replies: Vec<T> = Vec::new();
+        for a in answers.into_iter().filter(|a| a.ok) {
+            let key = a.key.clone().unwrap_or_else(|| asked.clone());
+            let parsed = parse(&a.bytes).and_then(|s| {
+                let n = exact(name(&s));
+                if !covers(&key, &n) {
+                    return Err(format!("names itself {:?}, but came on {key}, which does not cover {n}", name(&s)));
+                }
+                if replies.iter().any(|x| name(x) == name(&s)) {
+                    return Err(format!("a second node answers as {n} (one name, one node): ignored"));
+                }
+                Ok(s)
+            });
+            match parsed {
+                Ok(s) => replies.push(s),
+                Err(e) => self.malformed(rig, Malformed::new(&key, e)),
+            }
+        }
+        Polled { replies, via }
+    }
+
+    /// Asks `mocap/*/bridge/status` once: every bridge that answers announces its rig.
+    async fn discover(self: &Arc<Hub>) {
+        let asked = keys::bridge_status("*");
+        for a in query_all(&self.session, &asked, None, Duration::from_secs(2), status::MAX_BRIDGE_STATUS).await {
+            if !a.ok {
+                continue;
+            }
+            let key = a.key.unwrap_or_else(|| asked.clone());
+            let refused = match BridgeStatus::parse_any(&a.bytes) {
+                Ok(s) if covers(&key, &keys::bridge_status(&s.rig)) => {
+                    self.announce_rig(&s.rig, |_| ());
+                    continue;
+                }
+                Ok(s) => Malformed::new(&key, format!("names rig {:?}, not its key's", s.rig)),
+                Err(e) => Malformed::new(&key, e),
+            };
+            // A rig not yet known has no panel to show this in: logged only.
+            lock(&self.stats).malformed += 1;
+            if let Some(n) = self.warn_malformed.admit() {
+                tracing::warn!("malformed status from {}: {} (+{n} more since the last such warning)", refused.key, refused.error);
+            }
+        }
     }
 }
 
-/// The first-choice status key, else the `status` command on the control key (older nodes).
-async fn poll_status(session: &zenoh::Session, status_key: &str, control_key: &str) -> Polled {
-    let mut replies: Vec<Value> = query_all(session, status_key, None, Duration::from_secs(2))
-        .await
-        .into_iter()
-        .filter_map(|(ok, v)| ok.then_some(v))
-        .collect();
-    let mut via = "status";
-    if replies.is_empty() {
-        replies = query_all(session, control_key, Some("status"), Duration::from_secs(2))
-            .await
-            .into_iter()
-            .filter_map(|(ok, v)| (ok && v.is_object()).then_some(v))
-            .collect();
-        via = "control";
+/// Whether the key expression a reply came on covers the exact key `exact` (a node answering a
+/// wildcard query replies on the query's key, which covers every name; one replying on its own
+/// exact key covers only its own).
+pub fn covers(reply_key: &str, exact: &str) -> bool {
+    match (KeyExpr::try_from(reply_key), KeyExpr::try_from(exact)) {
+        (Ok(r), Ok(e)) => r.includes(&e),
+        _ => false,
     }
-    Polled { replies, via }
 }
 
-/// Queries `key` (payload optional) and returns every reply as (ok, JSON); a reply that is not JSON
-/// becomes `{"text": …}`.
-pub async fn query_all(session: &zenoh::Session, key: &str, payload: Option<&str>, timeout: Duration) -> Vec<(bool, Value)> {
+/// One reply of a query: success or error, the key it came on (success replies carry one), and its
+/// bytes.
+#[derive(Debug, Clone)]
+pub struct Answer {
+    pub ok: bool,
+    pub key: Option<String>,
+    pub bytes: Vec<u8>,
+}
+
+/// Queries `key` (payload optional) and returns at most [`MAX_REPLIES`] replies. A payload over
+/// `cap` bytes is not copied: its bytes become `cap + 1` spaces, which every parser here refuses
+/// as oversized.
+pub async fn query_all(session: &zenoh::Session, key: &str, payload: Option<&str>, timeout: Duration, cap: usize) -> Vec<Answer> {
     let mut get = session
         .get(key)
         .target(zenoh::query::QueryTarget::All)
@@ -607,46 +807,17 @@ pub async fn query_all(session: &zenoh::Session, key: &str, payload: Option<&str
     let Ok(replies) = get.await else { return Vec::new() };
     let mut out = Vec::new();
     while let Ok(r) = replies.recv_async().await {
-        let (ok, bytes) = match r.result() {
-            Ok(s) => (true, s.payload().to_bytes().to_vec()),
-            Err(e) => (false, e.payload().to_bytes().to_vec()),
+        let (ok, key, payload) = match r.result() {
+            Ok(s) => (true, Some(s.key_expr().as_str().to_string()), s.payload()),
+            Err(e) => (false, None, e.payload()),
         };
-        let v = serde_json::from_slice(&bytes).unwrap_or_else(|_| json!({"text": String::from_utf8_lossy(&bytes)}));
-        out.push((ok, v));
-        if out.len() >= 64 {
+        let bytes = if payload.len() > cap { vec![b' '; cap + 1] } else { payload.to_bytes().to_vec() };
+        out.push(Answer { ok, key, bytes });
+        if out.len() >= MAX_REPLIES {
             break;
         }
     }
     out
-}
-
-/// Parses the recorder's `start_utc` (`YYYY-MM-DDTHH:MM:SS[.ffffff]Z`) into Unix µs.
-pub fn parse_utc_us(s: &str) -> Option<u64> {
-    let b = s.as_bytes();
-    if b.len() < 20 || b[4] != b'-' || b[7] != b'-' || b[10] != b'T' || b[13] != b':' || b[16] != b':' || *b.last()? != b'Z' {
-        return None;
-    }
-    let num = |r: std::ops::Range<usize>| -> Option<i64> { s.get(r)?.parse().ok() };
-    let (y, mo, d, h, mi, se) = (num(0..4)?, num(5..7)?, num(8..10)?, num(11..13)?, num(14..16)?, num(17..19)?);
-    let frac = &s[19..s.len() - 1];
-    let micros: i64 = match frac.strip_prefix('.') {
-        Some(f) if !f.is_empty() && f.len() <= 9 && f.bytes().all(|c| c.is_ascii_digit()) => {
-            let padded = format!("{f:0<6}");
-            padded[..6].parse().ok()?
-        }
-        None if frac.is_empty() => 0,
-        _ => return None,
-    };
-    // Days from the civil date (Howard Hinnant's algorithm).
-    let y2 = if mo <= 2 { y - 1 } else { y };
-    let era = y2.div_euclid(400);
-    let yoe = y2 - era * 400;
-    let mp = (mo + 9) % 12;
-    let doy = (153 * mp + 2) / 5 + d - 1;
-    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
-    let days = era * 146_097 + doe - 719_468;
-    let secs = days * 86_400 + h * 3600 + mi * 60 + se;
-    u64::try_from(secs * 1_000_000 + micros).ok()
 }
 
 /// Subscribes to every rig's samples, frames and liveliness tokens, and starts the tickers and the
@@ -703,10 +874,17 @@ pub async fn start_feeds(hub: &Arc<Hub>) -> anyhow::Result<()> {
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(h.config.status_every);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut discovered: Option<Instant> = None;
         loop {
             tokio::select! {
                 _ = h.shutdown.cancelled() => break,
                 _ = tick.tick() => {
+                    h.expire_rigs(Instant::now());
+                    if discovered.is_none_or(|t| t.elapsed() >= DISCOVER_EVERY) {
+                        discovered = Some(Instant::now());
+                        let h2 = h.clone();
+                        tokio::spawn(async move { h2.discover().await });
+                    }
                     let due: Vec<String> = {
                         let mut g = lock(&h.rigs);
                         g.iter_mut().filter(|(_, r)| !r.polling).map(|(n, r)| { r.polling = true; n.clone() }).collect()
@@ -736,12 +914,11 @@ mod tests {
     }
 
     #[test]
-    fn utc_parses_like_the_recorder_writes_it() {
-        assert_eq!(parse_utc_us("1970-01-01T00:00:00.000000Z"), Some(0));
-        assert_eq!(parse_utc_us("2000-02-29T00:00:00.000001Z"), Some(951_782_400_000_001));
-        assert_eq!(parse_utc_us("2026-12-14T17:22:25.788000Z"), Some(1_797_268_945_788_000));
-        assert_eq!(parse_utc_us("2026-12-14T17:22:25Z"), Some(1_797_268_945_000_000));
-        assert_eq!(parse_utc_us("yesterday"), None);
-        assert_eq!(parse_utc_us("2026-12-14T17:22:25.7x8000Z"), None);
+    fn reply_keys_cover_exact_keys() {
+        assert!(covers("mocap/demo/recorder/*/status", "mocap/demo/recorder/rec/status"));
+        assert!(covers("mocap/demo/recorder/rec/status", "mocap/demo/recorder/rec/status"));
+        assert!(!covers("mocap/demo/recorder/evil/status", "mocap/demo/recorder/rec/status"));
+        assert!(!covers("mocap/other/recorder/*/status", "mocap/demo/recorder/rec/status"));
+        assert!(!covers("not a key//", "mocap/demo/recorder/rec/status"));
     }
 }

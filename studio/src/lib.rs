@@ -6,7 +6,12 @@
 //! queryables, and sends the page's commands to the control queryables, showing their replies.
 //!
 //! * [`hub`] — what the studio knows of every rig, fed by Zenoh callbacks that never block;
-//! * [`web`] — the HTTP side: routes, the embedded page, the access token, Origin and Host checks;
+//! * [`status`] — status and command replies parsed into typed, bounded views (nothing from the
+//!   network reaches a browser as it came);
+//! * [`server`] — the accept loop: connection caps, TLS, header-read timeouts;
+//! * [`web`] — the HTTP side: routes, the embedded page, the access token, Host and Origin checks,
+//!   the security headers of every response;
+//! * [`limit`] — connection, WebSocket, wrong-token and command limits;
 //! * [`client`] — one browser: throttled frames, a bounded reply queue, its commands;
 //! * [`command`] — the page's commands, checked, turned into Zenoh queries.
 //!
@@ -16,6 +21,9 @@ pub mod assets;
 pub mod client;
 pub mod command;
 pub mod hub;
+pub mod limit;
+pub mod server;
+pub mod status;
 pub mod web;
 
 use std::net::SocketAddr;
@@ -26,6 +34,8 @@ use mocap_body::Body;
 use tokio_util::sync::CancellationToken;
 
 pub use hub::Hub;
+pub use limit::Limits;
+pub use server::TlsFiles;
 
 /// How the studio runs; built by `main` from the command line, by tests directly.
 #[derive(Debug, Clone)]
@@ -46,6 +56,12 @@ pub struct StudioConfig {
     pub status_every: Duration,
     /// How long a command waits for its replies.
     pub command_timeout: Duration,
+    /// Connection, WebSocket, token and command limits.
+    pub limits: Limits,
+    /// Serve HTTPS with this certificate and key (PEM) instead of plain HTTP.
+    pub tls: Option<TlsFiles>,
+    /// A rig whose units' tokens all went and whose bridge stopped answering is forgotten after this.
+    pub rig_expire: Duration,
 }
 
 impl StudioConfig {
@@ -59,6 +75,9 @@ impl StudioConfig {
             panel_hz: 10.0,
             status_every: Duration::from_secs(1),
             command_timeout: Duration::from_secs(5),
+            limits: Limits::default(),
+            tls: None,
+            rig_expire: hub::RIG_EXPIRE,
         }
     }
 }
@@ -66,14 +85,16 @@ impl StudioConfig {
 /// Why the configuration cannot run.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("--listen {0}: a non-loopback address needs an access token (one is generated unless --token is given)")]
+    #[error("--listen {0}: a non-loopback address needs an access token (one is generated unless --token-file or MOCAP_STUDIO_TOKEN gives one)")]
     NoToken(SocketAddr),
-    #[error("--token: {0}")]
+    #[error("access token: {0}")]
     BadToken(String),
     #[error("--rig {0:?}: {1}")]
     BadRig(String, String),
     #[error("--pose-hz / --panel-hz must be positive and at most 1000, got {0}")]
     BadRate(f64),
+    #[error(transparent)]
+    Tls(#[from] server::TlsError),
 }
 
 impl StudioConfig {
@@ -107,13 +128,14 @@ pub struct Running {
 impl Running {
     /// The URL to open (with the token when one is required).
     pub fn url(&self) -> String {
-        web::url_for(self.addr, self.hub.token())
+        web::url_for(self.addr, self.hub.token(), self.hub.config.tls.is_some())
     }
 }
 
 /// Binds, subscribes and serves until `shutdown`; returns once listening (tests read `addr`).
 pub async fn start(config: StudioConfig, session: zenoh::Session, shutdown: CancellationToken) -> anyhow::Result<Running> {
     config.validate()?;
+    let tls = config.tls.as_ref().map(server::load_tls).transpose().map_err(ConfigError::from)?;
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
         .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;
@@ -121,12 +143,10 @@ pub async fn start(config: StudioConfig, session: zenoh::Session, shutdown: Canc
     let hub = Hub::new(config, session, addr, shutdown.clone());
     hub::start_feeds(&hub).await?;
     let app = web::router(hub.clone());
-    let sd = shutdown.clone();
+    let (h, sd) = (hub.clone(), shutdown.clone());
     let task = tokio::spawn(async move {
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move { sd.cancelled().await })
-            .await
-            .map_err(|e| anyhow::anyhow!("HTTP server: {e}"))
+        server::serve(listener, app, h, tls, sd).await;
+        Ok(())
     });
     Ok(Running { addr, hub, task })
 }
@@ -135,6 +155,13 @@ pub async fn start(config: StudioConfig, session: zenoh::Session, shutdown: Canc
 pub async fn run(config: StudioConfig, session: zenoh::Session, shutdown: CancellationToken) -> anyhow::Result<()> {
     let running = start(config, session, shutdown.clone()).await?;
     println!("mocap-studio: open {}", running.url());
+    if !running.addr.ip().is_loopback() && running.hub.config.tls.is_none() {
+        tracing::warn!(
+            "serving plain HTTP on {}: the access token and every command cross the network unencrypted; \
+             give --tls-cert/--tls-key for HTTPS (studio/README.md, 'HTTPS on a LAN')",
+            running.addr
+        );
+    }
     if running.addr.ip().is_unspecified() {
         println!("mocap-studio: listening on every interface; from another machine use this host's address instead of {}", running.addr.ip());
     }

@@ -23,10 +23,18 @@ struct Cli {
     /// The rig shown first (default: the first that publishes; others are selectable in the page).
     #[arg(long)]
     rig: Option<String>,
-    /// The access token (16–128 of [A-Za-z0-9_-]). Default on a non-loopback --listen: a random one,
-    /// printed in the URL. Given on loopback, it is required there too.
-    #[arg(long, env = "MOCAP_STUDIO_TOKEN")]
-    token: Option<String>,
+    /// A file holding the access token (16–128 of [A-Za-z0-9_-], random: e.g. `openssl rand -hex 16`;
+    /// one line). The environment variable MOCAP_STUDIO_TOKEN may hold it instead. Default on a
+    /// non-loopback --listen: a random one, printed in the URL. Given on loopback, it is required there
+    /// too. (There is no --token flag: a secret on the command line shows in `ps`.)
+    #[arg(long, value_name = "FILE")]
+    token_file: Option<PathBuf>,
+    /// Serve HTTPS with this certificate chain (PEM), e.g. one that deploy/zenoh/make-certs.sh makes.
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
     /// Body file (JSON, layout of crates/mocap-body/bodies/human12.json); default: the thesis's Table 1.
     #[arg(long)]
     body: Option<PathBuf>,
@@ -57,11 +65,35 @@ fn split_listen(values: Vec<String>) -> anyhow::Result<(Option<SocketAddr>, Vec<
     Ok((http, zenoh))
 }
 
+/// The token of `--token-file` or `MOCAP_STUDIO_TOKEN` (the file wins), checked.
+fn given_token(file: Option<&std::path::Path>, env: Option<String>) -> anyhow::Result<Option<String>> {
+    let (t, from) = match (file, env) {
+        (Some(f), _) => {
+            let text = std::fs::read_to_string(f).with_context(|| format!("--token-file {}", f.display()))?;
+            warn_if_readable_by_others(f);
+            (text.trim_end_matches(['\n', '\r']).to_string(), format!("--token-file {}", f.display()))
+        }
+        (None, Some(e)) if !e.is_empty() => (e, "MOCAP_STUDIO_TOKEN".to_string()),
+        _ => return Ok(None),
+    };
+    mocap_studio::web::check_token_text(&t).map_err(|e| anyhow::anyhow!("{from}: {e}"))?;
+    Ok(Some(t))
+}
+
+fn warn_if_readable_by_others(f: &std::path::Path) {
+    use std::os::unix::fs::PermissionsExt;
+    if let Ok(m) = std::fs::metadata(f) {
+        if m.permissions().mode() & 0o077 != 0 {
+            tracing::warn!("--token-file {}: readable by other users (mode {:o}); chmod 600 it", f.display(), m.permissions().mode() & 0o777);
+        }
+    }
+}
+
 fn config(cli: &mut Cli) -> anyhow::Result<StudioConfig> {
     let (http, zenoh_listen) = split_listen(std::mem::take(&mut cli.zenoh.listen))?;
     cli.zenoh.listen = zenoh_listen;
     let listen = http.unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 8080)));
-    let token = match cli.token.take() {
+    let token = match given_token(cli.token_file.as_deref(), std::env::var("MOCAP_STUDIO_TOKEN").ok())? {
         Some(t) => Some(t),
         None if !listen.ip().is_loopback() => Some(mocap_studio::web::generate_token().context("generating the access token")?),
         None => None,
@@ -73,6 +105,9 @@ fn config(cli: &mut Cli) -> anyhow::Result<StudioConfig> {
     let mut c = StudioConfig::new(listen, token, cli.rig.clone(), body);
     c.pose_hz = cli.pose_hz;
     c.panel_hz = cli.panel_hz;
+    if let (Some(cert), Some(key)) = (&cli.tls_cert, &cli.tls_key) {
+        c.tls = Some(mocap_studio::TlsFiles { cert: cert.clone(), key: key.clone() });
+    }
     c.validate()?;
     Ok(c)
 }
@@ -113,8 +148,24 @@ mod tests {
         let c = config(&mut cli).unwrap();
         assert!(c.token.as_ref().is_some_and(|t| t.len() == 32));
         assert_eq!(cli.zenoh.listen, vec!["tcp/127.0.0.1:0"]);
-        let mut cli = Cli::parse_from(["mocap-studio", "--token", "short"]);
-        assert!(config(&mut cli).unwrap_err().to_string().contains("16–128"));
+        let dir = std::env::temp_dir().join(format!("mocap-studio-token-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("token");
+        std::fs::write(&f, "short\n").unwrap();
+        let mut cli = Cli::parse_from(["mocap-studio", "--token-file", f.to_str().unwrap()]);
+        let e = config(&mut cli).unwrap_err().to_string();
+        assert!(e.contains("16–128") && e.contains("--token-file"), "{e}");
+        std::fs::write(&f, "passwordpassword\n").unwrap();
+        let e = format!("{:#}", given_token(Some(&f), None).unwrap_err());
+        assert!(e.contains("too easy to guess"), "{e}");
+        std::fs::write(&f, "Zq3-vT9_kLp2xWm8RbN4\n").unwrap();
+        assert_eq!(given_token(Some(&f), Some("ignored".into())).unwrap().as_deref(), Some("Zq3-vT9_kLp2xWm8RbN4"));
+        assert_eq!(given_token(None, Some("k2J9xQ7mWv3Lp8Zt5Rn1Yb6c".into())).unwrap().as_deref(), Some("k2J9xQ7mWv3Lp8Zt5Rn1Yb6c"));
+        assert!(format!("{:#}", given_token(None, Some("aaaaaaaaaaaaaaaaaaaa".into())).unwrap_err()).contains("MOCAP_STUDIO_TOKEN"));
+        assert!(given_token(Some(&dir.join("missing")), None).is_err());
+        assert!(Cli::try_parse_from(["mocap-studio", "--token", "Zq3-vT9_kLp2xWm8RbN4"]).is_err(), "no secret on the command line");
+        assert!(Cli::try_parse_from(["mocap-studio", "--tls-cert", "c.pem"]).is_err(), "a certificate needs its key");
+        std::fs::remove_dir_all(&dir).ok();
         let mut cli = Cli::parse_from(["mocap-studio"]);
         let c = config(&mut cli).unwrap();
         assert!(c.token.is_none());

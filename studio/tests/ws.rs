@@ -246,7 +246,7 @@ async fn http_get(addr: SocketAddr, path: &str, headers: &[(&str, &str)]) -> (u1
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_token_origin_and_host_are_checked() {
-    let token = "0123456789abcdef0123456789abcdef";
+    let token = "9f3b1c7e42d8a06b5e1f9c3d7a2b8e40";
     let s = studio("ws3", Some(token)).await;
     assert_eq!(s.token.as_deref(), Some(token));
     let a = s.addr;
@@ -254,9 +254,11 @@ async fn the_token_origin_and_host_are_checked() {
     let (code, text) = http_get(a, "/", &[]).await;
     assert_eq!(code, 401);
     assert!(text.contains("access token"), "{text}");
-    assert_eq!(http_get(a, "/?token=0123456789abcdef0123456789abcdee", &[]).await.0, 401);
-    let (code, text) = http_get(a, &format!("/?token={token}"), &[]).await;
-    assert_eq!(code, 200);
+    assert_eq!(http_get(a, "/?token=9f3b1c7e42d8a06b5e1f9c3d7a2b8e41", &[]).await.0, 401);
+    // The token in the URL is taken into a cookie and out of the address bar (issue 24).
+    let (code, text) = http_get(a, &format!("/?token={token}&rig=ws3"), &[]).await;
+    assert_eq!(code, 303, "{text}");
+    assert!(text.to_ascii_lowercase().contains("location: /?rig=ws3\r\n"), "{text}");
     let cookie = text
         .lines()
         .find_map(|l| l.strip_prefix("set-cookie: ").or_else(|| l.strip_prefix("Set-Cookie: ")))

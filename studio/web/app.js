@@ -1,7 +1,7 @@
 // The studio page: one WebSocket to the studio (JSON messages, see studio/README.md), the 3D view,
 // the unit panel, and the controls. Every control is a round trip whose reply is shown.
 import { Skeleton } from './skeleton.js';
-import { Panel, esc, fmt } from './panel.js';
+import { Panel, el, fmt } from './panel.js';
 
 const $ = (id) => document.getElementById(id);
 const state = {
@@ -44,9 +44,10 @@ function log(r) {
 
 function connect() {
   const proto = location.protocol === 'https:' ? 'wss:' : 'ws:';
+  // The access token travels in the studio's HttpOnly cookie, never in this URL (the studio took
+  // it out of the address bar with a redirect on the first visit).
   const params = new URLSearchParams(location.search);
   const q = new URLSearchParams();
-  if (params.get('token')) q.set('token', params.get('token'));
   if (params.get('rig')) q.set('rig', params.get('rig'));
   const ws = new WebSocket(`${proto}//${location.host}/ws${q.toString() ? '?' + q : ''}`);
   state.ws = ws;
@@ -95,7 +96,7 @@ function setRigs(rigs, rig) {
   const sel = $('rig');
   const want = [...new Set([...(state.rigs), ...(state.rig ? [state.rig] : [])])].sort();
   if ([...sel.options].map((o) => o.value).join() !== want.join()) {
-    sel.innerHTML = want.map((r) => `<option value="${esc(r)}">${esc(r)}</option>`).join('');
+    sel.replaceChildren(...want.map((r) => { const o = el('option', '', r); o.value = r; return o; }));
   }
   if (state.rig) sel.value = state.rig;
 }
@@ -112,22 +113,31 @@ function showPanel(p) {
   on.textContent = `${p.online} of ${p.expected} units online`;
   on.className = `online${p.online < p.expected ? ' alert' : ''}`;
   panel.update(p, state.bodyNodes);
-  $('ports').innerHTML = (p.ports || []).map((x) => `port ${esc(x.path)}: ${esc(x.state)}, rejected ${esc(JSON.stringify(x.rejected))}`).join('<br>');
+  $('ports').replaceChildren(...(p.ports || []).map((x) => el('div', '', `port ${x.path ?? '?'}: ${x.state ?? '?'}, rejected ${JSON.stringify(x.rejected ?? {})}`)));
+  // Status replies the studio refused: shown as text, never as what they contained.
+  $('malformed').replaceChildren(...(p.malformed || []).map((m) => el('div', 'bad', `malformed status from ${m.key}: ${m.error}`)));
   $('bridge').textContent = p.bridge
-    ? `bridge: up ${fmt(p.bridge.uptime_s, 0)} s, published ${p.bridge.published}, overflow ${p.bridge.publish_overflow}` +
+    ? `bridge: up ${fmt(p.bridge.uptime_s, 0)} s, published ${fmt(p.bridge.published)}, overflow ${fmt(p.bridge.publish_overflow)}` +
       (p.clock_offset_ms !== null ? `, clock offset ${fmt(p.clock_offset_ms, 1)} ms` : '')
     : 'bridge: no status answer';
   const pr = p.processors || [];
-  $('processors').innerHTML = pr.length
-    ? pr.map((x) => `${esc(x.name)} → ${esc(x.output)}${x.publishes_pose ? ' (the pose shown)' : ''}: ${x.calibrated ? 'calibrated' : 'not calibrated'}${x.collecting_tpose ? ', collecting T-pose' : ''}, ${x.frames} frames`).join('<br>')
-    : 'no processor answers (the view shows each unit\'s own orientation)';
+  $('processors').replaceChildren(...(pr.length
+    ? pr.map((x) => el('div', '', `${x.name} → ${x.output ?? '?'}${x.publishes_pose ? ' (the pose shown)' : ''}: ${x.calibrated ? 'calibrated' : 'not calibrated'}${x.collecting_tpose ? ', collecting T-pose' : ''}, ${fmt(x.frames)} frames`))
+    : ["no processor answers (the view shows each unit's own orientation)"]));
   const recs = p.recorders || [];
   state.recording = recs.some((r) => r.recording);
-  $('recorders').innerHTML = recs.length
-    ? recs.map((r) => `<div class="rec" data-recorder="${esc(r.name)}"><b>${esc(r.name)}</b> ` + (r.recording
-      ? `<span class="on">● REC</span> ${esc(r.session)} ${fmt(r.duration_s, 1)} s — received ${r.received}, recovered ${r.recovered}, lost ${r.lost}, marks ${r.annotations ?? 0}`
-      : 'idle') + '</div>').join('')
-    : '<span class="small">no recorder answers for this rig</span>';
+  $('recorders').replaceChildren(...(recs.length
+    ? recs.map((r) => {
+      const d = el('div', 'rec', el('b', '', r.name), ' ');
+      d.dataset.recorder = r.name;
+      if (r.recording) {
+        d.append(el('span', 'on', '● REC'), ` ${r.session ?? ''} ${fmt(r.duration_s, 1)} s — received ${fmt(r.received)}, recovered ${fmt(r.recovered)}, lost ${fmt(r.lost)}, marks ${fmt(r.annotations ?? 0)}`);
+      } else {
+        d.append('idle');
+      }
+      return d;
+    })
+    : [el('span', 'small', 'no recorder answers for this rig')]));
   $('rec-start').disabled = !recs.length || state.recording;
   $('rec-stop').disabled = !state.recording;
   $('rec-mark').disabled = !state.recording;

@@ -1,6 +1,17 @@
 // The unit panel: a row per SOU and one per sensor, from the studio's panel messages (≤ 10 Hz).
-const esc = (s) => String(s ?? '').replace(/[&<>"']/g, (c) => ({ '&': '&amp;', '<': '&lt;', '>': '&gt;', '"': '&quot;', "'": '&#39;' }[c]));
-const fmt = (v, d = 0) => (v === null || v === undefined ? '–' : Number(v).toFixed(d));
+//
+// Everything in a panel came over the network, so the page is built from DOM nodes and text only:
+// no string from a message is ever parsed as HTML (and the page's Content Security Policy forbids
+// inline script, so a slip would still be inert).
+const fmt = (v, d = 0) => (v === null || v === undefined || !Number.isFinite(Number(v)) ? '–' : Number(v).toFixed(d));
+
+// An element with a class and text (or children).
+function el(tag, cls, ...children) {
+  const e = document.createElement(tag);
+  if (cls) e.className = cls;
+  for (const c of children) e.append(c instanceof Node ? c : String(c ?? ''));
+  return e;
+}
 
 function age(ms) {
   if (ms === null || ms === undefined) return '–';
@@ -11,19 +22,22 @@ function age(ms) {
 
 function rejected(port) {
   if (!port || !port.rejected) return '';
-  const parts = Object.entries(port.rejected).filter(([, n]) => n > 0).map(([k, n]) => `${k.replaceAll('_', ' ')} ${n}`);
-  return parts.length ? esc(parts.join(', ')) : '0';
+  const parts = Object.entries(port.rejected).filter(([, n]) => n > 0).map(([k, n]) => `${String(k).replaceAll('_', ' ')} ${fmt(n)}`);
+  return parts.length ? parts.join(', ') : '0';
 }
 
+// A sensor's fusion state as text pieces, some of them marked.
 function fusion(f) {
-  if (!f) return '';
+  if (!f) return [];
   const bits = [];
   bits.push(f.rest ? 'rest' : 'moving');
-  if (Array.isArray(f.bias_dps)) bits.push(`bias ${f.bias_dps.map((b) => Number(b).toFixed(2)).join('/')} °/s`);
-  if (f.mag_disturbance) bits.push('<span class="warn">mag disturbed</span>');
-  if (f.clipped_acc || f.clipped_gyr) bits.push(`<span class="bad">clipped acc ${f.clipped_acc ?? 0} gyr ${f.clipped_gyr ?? 0}</span>`);
-  if (f.frame_hz !== undefined) bits.push(`${fmt(f.frame_hz, 0)} Hz (mag ${fmt(f.mag_hz, 0)})`);
-  return bits.join(' · ');
+  if (Array.isArray(f.bias_dps)) bits.push(`bias ${f.bias_dps.map((b) => fmt(b, 2)).join('/')} °/s`);
+  if (f.mag_disturbance) bits.push(el('span', 'warn', 'mag disturbed'));
+  if (f.clipped_acc || f.clipped_gyr) bits.push(el('span', 'bad', `clipped acc ${fmt(f.clipped_acc ?? 0)} gyr ${fmt(f.clipped_gyr ?? 0)}`));
+  if (f.frame_hz !== undefined && f.frame_hz !== null) bits.push(`${fmt(f.frame_hz, 0)} Hz (mag ${fmt(f.mag_hz, 0)})`);
+  const out = [];
+  bits.forEach((b, i) => { if (i) out.push(' · '); out.push(b); });
+  return out;
 }
 
 function spark(canvas, hist) {
@@ -49,32 +63,33 @@ export class Panel {
   constructor(tbody, onReset) {
     this.tbody = tbody;
     this.onReset = onReset;
-    this.rows = new Map();   // sou → { unit, sensors: [tr, tr], spark }
+    this.rows = new Map();   // sou → { unit, cells, sensors: [tr, tr], spark }
   }
 
   row(u) {
     let r = this.rows.get(u.sou);
     if (r) return r;
-    const unit = document.createElement('tr');
-    unit.className = 'unit';
+    const unit = el('tr', 'unit');
     unit.dataset.sou = u.sou;
-    unit.innerHTML = `<td><span class="dot"></span>${esc(u.sou)}</td><td class="st"></td><td class="rate"></td>
-      <td><canvas class="spark"></canvas></td><td class="gaps"></td><td class="age"></td><td class="rej"></td>
-      <td><button class="small-btn reset" title="pulse DTR on this unit's port (restarts the Nano)">reset</button></td>`;
-    const btn = unit.querySelector('button.reset');
+    const cells = { st: el('td', 'st'), rate: el('td', 'rate'), gaps: el('td', 'gaps'), age: el('td', 'age'), rej: el('td', 'rej') };
+    const canvas = el('canvas', 'spark');
+    const btn = el('button', 'small-btn reset', 'reset');
+    btn.title = "pulse DTR on this unit's port (restarts the Nano)";
     btn.dataset.sou = u.sou;
     btn.addEventListener('click', () => this.onReset(u.sou, btn));
+    unit.append(el('td', '', el('span', 'dot'), u.sou), cells.st, cells.rate, el('td', '', canvas), cells.gaps, cells.age, cells.rej, el('td', '', btn));
     const sensors = [0, 1].map(() => {
-      const tr = document.createElement('tr');
-      tr.className = 'sensor';
-      tr.innerHTML = '<td class="node"></td><td class="mv" colspan="2"></td><td class="fusion" colspan="5"></td>';
+      const tr = el('tr', 'sensor');
+      const mv = el('td', 'mv'); mv.colSpan = 2;
+      const fu = el('td', 'fusion'); fu.colSpan = 5;
+      tr.append(el('td', 'node'), mv, fu);
       return tr;
     });
     // Keep rows sorted by SOU id.
     const after = [...this.rows.keys()].filter((k) => k < u.sou).sort().pop();
     const anchor = after ? this.rows.get(after).sensors[1].nextSibling : this.tbody.firstChild;
     for (const tr of [unit, ...sensors]) this.tbody.insertBefore(tr, anchor);
-    r = { unit, sensors, spark: unit.querySelector('canvas.spark') };
+    r = { unit, cells, sensors, spark: canvas };
     this.rows.set(u.sou, r);
     return r;
   }
@@ -87,16 +102,16 @@ export class Panel {
       const moving = u.sensors.some((s) => s.moving);
       r.unit.className = `unit ${u.alive ? 'up' : 'down'}${moving ? ' moving' : ''}`;
       r.unit.dataset.alive = String(u.alive);
-      const st = r.unit.querySelector('.st');
-      st.textContent = u.alive ? 'online' : (u.seen ? 'offline' : 'never seen');
-      if (u.drops) st.textContent += ` (${u.drops} drop${u.drops > 1 ? 's' : ''})`;
-      if (u.port && u.port.state && u.port.state !== 'open') st.textContent += ` · port ${u.port.state}`;
-      r.unit.querySelector('.rate').textContent = fmt(u.rate, 1);
-      r.unit.querySelector('.rate').title = u.bridge ? `bridge: ${fmt(u.bridge.lines_per_s, 1)} lines/s, device gaps ${u.bridge.device_seq_gaps}` : '';
-      r.unit.querySelector('.gaps').textContent = u.received === null ? '–' : `${u.gaps} / ${u.lost}`;
-      r.unit.querySelector('.age').textContent = age(u.age_ms);
-      r.unit.querySelector('.rej').innerHTML = rejected(u.port);
-      r.unit.querySelector('.rej').title = u.port ? `${u.port.path}, opened ${u.port.opens}×${u.port.last_error ? ', ' + u.port.last_error : ''}` : '';
+      let st = u.alive ? 'online' : (u.seen ? 'offline' : 'never seen');
+      if (u.drops) st += ` (${fmt(u.drops)} drop${u.drops > 1 ? 's' : ''})`;
+      if (u.port && u.port.state && u.port.state !== 'open') st += ` · port ${u.port.state}`;
+      r.cells.st.textContent = st;
+      r.cells.rate.textContent = fmt(u.rate, 1);
+      r.cells.rate.title = u.bridge ? `bridge: ${fmt(u.bridge.lines_per_s, 1)} lines/s, device gaps ${fmt(u.bridge.device_seq_gaps)}` : '';
+      r.cells.gaps.textContent = u.received === null ? '–' : `${fmt(u.gaps)} / ${fmt(u.lost)}`;
+      r.cells.age.textContent = age(u.age_ms);
+      r.cells.rej.textContent = rejected(u.port);
+      r.cells.rej.title = u.port ? `${u.port.path ?? ''}, opened ${fmt(u.port.opens)}×${u.port.last_error ? ', ' + u.port.last_error : ''}` : '';
       spark(r.spark, u.rate_hist);
       u.sensors.forEach((s, k) => {
         const tr = r.sensors[k];
@@ -105,7 +120,7 @@ export class Panel {
         const seg = bodyNodes.get(s.node);
         tr.querySelector('.node').textContent = `${s.node}${seg ? ' ' + seg.segment.replaceAll('_', ' ') : ''}`;
         tr.querySelector('.mv').textContent = !s.present ? (u.seen ? 'no sensor' : '') : (s.moving ? `moving ${fmt(s.speed_dps, 0)} °/s` : 'still');
-        tr.querySelector('.fusion').innerHTML = fusion(s.fusion);
+        tr.querySelector('.fusion').replaceChildren(...fusion(s.fusion));
       });
     }
     for (const [sou, r] of this.rows) {
@@ -117,4 +132,4 @@ export class Panel {
   }
 }
 
-export { esc, fmt };
+export { el, fmt };

@@ -70,6 +70,44 @@ where
     }
 }
 
+/// At most one event per window, for our own warnings that a peer can trigger at any rate: `admit`
+/// says whether to log now and how many were suppressed since the last one logged.
+///
+/// ```
+/// # use std::time::Duration;
+/// let every = mocap_node::ratelimit::Every::new(Duration::from_secs(5));
+/// if let Some(suppressed) = every.admit() {
+///     eprintln!("malformed reply (+{suppressed} more since the last warning)");
+/// }
+/// ```
+#[derive(Debug)]
+pub struct Every {
+    window: Duration,
+    state: Mutex<(Option<Instant>, u64)>,
+}
+
+impl Every {
+    pub fn new(window: Duration) -> Every {
+        Every { window, state: Mutex::new((None, 0)) }
+    }
+
+    /// `Some(n)`: log this one, `n` were suppressed before it; `None`: suppress it.
+    pub fn admit(&self) -> Option<u64> {
+        let now = Instant::now();
+        let mut g = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        match g.0 {
+            Some(t) if now.duration_since(t) < self.window => {
+                g.1 += 1;
+                None
+            }
+            _ => {
+                g.0 = Some(now);
+                Some(std::mem::take(&mut g.1))
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -98,6 +136,16 @@ mod tests {
 
     fn lines(buf: &Buf) -> Vec<String> {
         String::from_utf8(buf.0.lock().unwrap().clone()).unwrap().lines().map(str::to_string).collect()
+    }
+
+    #[test]
+    fn every_admits_one_per_window_and_counts_the_rest() {
+        let e = Every::new(Duration::from_millis(200));
+        assert_eq!(e.admit(), Some(0));
+        assert_eq!((0..9).filter_map(|_| e.admit()).count(), 0);
+        std::thread::sleep(Duration::from_millis(250));
+        assert_eq!(e.admit(), Some(9));
+        assert_eq!(e.admit(), None);
     }
 
     #[test]

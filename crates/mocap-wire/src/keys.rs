@@ -15,6 +15,15 @@ pub fn check_chunk(what: &str, s: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// Checks a SOU id (the first field of a unit's line, the last chunk of its keys): 1–16 ASCII
+/// letters and digits ([`crate::sample::MAX_SOU_ID`]).
+pub fn check_sou(s: &str) -> Result<(), String> {
+    if s.is_empty() || s.len() > crate::sample::MAX_SOU_ID || !s.bytes().all(|b| b.is_ascii_alphanumeric()) {
+        return Err(format!("SOU id {s:?} must be 1–{} letters and digits", crate::sample::MAX_SOU_ID));
+    }
+    Ok(())
+}
+
 /// Turns a host name into a valid rig name (`pi-4.local` → `pi-4_local`).
 pub fn sanitize_chunk(s: &str) -> String {
     let t: String = s
@@ -161,6 +170,16 @@ pub fn sou_of_raw_history_key(key: &str) -> Option<&str> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sou_ids() {
+        for ok in ["N0", "N12", "abc", "A1234567890BCDEF"] {
+            assert!(check_sou(ok).is_ok(), "{ok}");
+        }
+        for bad in ["", "*", "N-1", "N_1", "a/b", "A1234567890BCDEFG", "N1 ", "\u{e9}"] {
+            assert!(check_sou(bad).unwrap_err().contains("SOU id"), "{bad}");
+        }
+    }
 
     #[test]
     fn keys_have_the_documented_shape() {
