@@ -2,6 +2,8 @@
 //! `<prefix>/pose` and `<prefix>/joint/<node>`, answer `<prefix>/processor/<name>/control`
 //! (`tpose [seconds]`, `status`; only a query on that exact key carries a command, and every command
 //! is answered) and `<prefix>/processor/<name>/status` (read-only, the same JSON as `status`).
+//! It holds a liveliness token on its control key and refuses to start when another node already
+//! holds one there (`mocap_node::one_node`).
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -37,6 +39,11 @@ struct Counts {
 
 /// Runs until `shutdown`.
 pub async fn run(config: LiveConfig, streamer: Streamer, session: zenoh::Session, shutdown: CancellationToken) -> anyhow::Result<()> {
+    let control_key = keys::processor_control(&config.output, &config.name);
+    let status_key = keys::processor_status(&config.output, &config.name);
+    // One name, one node: refuse to start when another processor already holds our control key (its
+    // liveliness token answers), before publishing or declaring anything; then hold the token.
+    let claim = mocap_node::one_node::claim(&session, "stream processor", &control_key, Some(&status_key)).await?;
     let streamer = Arc::new(Mutex::new(streamer));
     let counts = Arc::new(Mutex::new(Counts::default()));
     let pose_pub = session
@@ -58,9 +65,7 @@ pub async fn run(config: LiveConfig, streamer: Streamer, session: zenoh::Session
         subs.push(sub);
     }
     drop(tx);
-    let control_key = keys::processor_control(&config.output, &config.name);
     let control = session.declare_queryable(control_key.clone()).await.map_err(|e| anyhow::anyhow!("declaring {control_key}: {e}"))?;
-    let status_key = keys::processor_status(&config.output, &config.name);
     let status_q = session.declare_queryable(status_key.clone()).await.map_err(|e| anyhow::anyhow!("declaring {status_key}: {e}"))?;
     let status = |streamer: &Mutex<Streamer>, counts: &Mutex<Counts>| {
         let st = streamer.lock().unwrap_or_else(|p| p.into_inner());
@@ -150,5 +155,6 @@ pub async fn run(config: LiveConfig, streamer: Streamer, session: zenoh::Session
         let _ = s.undeclare().await;
     }
     let _ = tokio::time::timeout(Duration::from_secs(1), pose_pub.undeclare()).await;
+    drop(claim);
     Ok(())
 }

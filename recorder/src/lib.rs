@@ -177,6 +177,26 @@ pub async fn run(config: RecorderConfig, session: zenoh::Session, shutdown: Canc
         sub_keys = config.rigs.iter().flat_map(|r| default_keys(r)).collect();
     }
     anyhow::ensure!(!sub_keys.is_empty(), "nothing to record: give --rig or --key");
+    // Control keys: one per rig we know by name.
+    let mut control_rigs: Vec<String> = config.rigs.clone();
+    for k in &config.keys {
+        let r = rig_of(k);
+        if !r.is_empty() && !r.contains('*') && !control_rigs.contains(&r) {
+            control_rigs.push(r);
+        }
+    }
+    if control_rigs.is_empty() {
+        control_rigs.push("*".into());
+    }
+    // One name, one node: refuse to start when another recorder already holds one of our control
+    // keys (its liveliness token answers), before subscribing or declaring anything; then hold a
+    // token on each for as long as we run.
+    let mut claims = Vec::new();
+    for r in &control_rigs {
+        let key = keys::recorder_control(r, &config.name);
+        let status = keys::recorder_status(r, &config.name);
+        claims.push(mocap_node::one_node::claim(&session, "recorder", &key, Some(&status)).await?);
+    }
     let state: Shared = Default::default();
     let config = Arc::new(config);
     let mut subs = Vec::new();
@@ -192,17 +212,6 @@ pub async fn run(config: RecorderConfig, session: zenoh::Session, shutdown: Canc
             .map_err(|e| anyhow::anyhow!("subscribing to {k}: {e}"))?;
         subs.push(sub);
     }
-    // Control keys: one per rig we know by name.
-    let mut control_rigs: Vec<String> = config.rigs.clone();
-    for k in &config.keys {
-        let r = rig_of(k);
-        if !r.is_empty() && !r.contains('*') && !control_rigs.contains(&r) {
-            control_rigs.push(r);
-        }
-    }
-    if control_rigs.is_empty() {
-        control_rigs.push("*".into());
-    }
     let mut stopped = Vec::new();
     let (cmd_tx, mut cmd_rx) = tokio::sync::mpsc::channel::<(String, tokio::sync::oneshot::Sender<serde_json::Value>)>(16);
     let tasks = tokio_util::task::TaskTracker::new();
@@ -211,6 +220,7 @@ pub async fn run(config: RecorderConfig, session: zenoh::Session, shutdown: Canc
         let q = session.declare_queryable(key.clone()).await.map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
         let skey = keys::recorder_status(r, &config.name);
         let sq = session.declare_queryable(skey.clone()).await.map_err(|e| anyhow::anyhow!("declaring {skey}: {e}"))?;
+        let reply_key = zenoh::key_expr::KeyExpr::try_from(skey.clone()).map_err(|e| anyhow::anyhow!("{skey}: {e}"))?;
         let (tx, sd, st, cfg) = (cmd_tx.clone(), shutdown.clone(), state.clone(), config.clone());
         tasks.spawn(async move {
             loop {
@@ -218,7 +228,9 @@ pub async fn run(config: RecorderConfig, session: zenoh::Session, shutdown: Canc
                     _ = sd.cancelled() => break,
                     q = sq.recv_async() => {
                         let Ok(query) = q else { break };
-                        let _ = query.reply(query.key_expr().clone(), status(&st, &cfg).to_string()).await;
+                        // On our own key, not the query's: a wildcard query (`recorder/*/status`,
+                        // how `ctl --recorder '*'` finds the recorders) learns our name from it.
+                        let _ = query.reply(reply_key.clone(), status(&st, &cfg).to_string()).await;
                     }
                     q = q.recv_async() => {
                         let Ok(query) = q else { break };
@@ -282,6 +294,7 @@ pub async fn run(config: RecorderConfig, session: zenoh::Session, shutdown: Canc
     for s in subs {
         let _ = s.undeclare().await;
     }
+    drop(claims);
     Ok(stopped)
 }
 
@@ -925,6 +938,7 @@ fn reply_within(command: &str) -> Duration {
 }
 
 /// Sends a control command to a recorder and returns its replies (one per recorder that answered).
+/// Fails when two nodes answer one recorder's exact control key (see `mocap_node::one_node`).
 /// `recorder` may be `*`: the recorders of the rig are found through their status keys, and the
 /// command goes to each one's exact control key (a wildcard query carries no command). A fresh
 /// session may not have learnt the route to the recorder yet, so an unanswered query is repeated for
@@ -942,15 +956,10 @@ pub async fn control(
         let mut out = Vec::new();
         for name in &names {
             let key = keys::recorder_control(rig, name);
-            let replies = session
-                .get(key.clone())
-                .payload(command.to_string())
-                .target(zenoh::query::QueryTarget::All)
-                .timeout(reply_within(command))
-                .consolidation(zenoh::query::ConsolidationMode::None)
-                .await
-                .map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
-            while let Ok(r) = replies.recv_async().await {
+            let replies = mocap_node::one_node::get_all(session, &key, Some(command), reply_within(command)).await?;
+            // One name, one node: two replies on one exact key are two recorders, and neither is the answer.
+            mocap_node::one_node::one_reply(&key, &replies)?;
+            for r in replies {
                 let (ok, bytes) = match r.result() {
                     Ok(s) => (true, s.payload().to_bytes().to_vec()),
                     Err(e) => (false, e.payload().to_bytes().to_vec()),

@@ -150,6 +150,15 @@ pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: Cancel
         }
         specs.push((p, baud));
     }
+    // One name, one node: refuse to start when another bridge already holds this rig's control key
+    // (its liveliness token answers), before opening a port or declaring anything; then hold the token.
+    let claim = mocap_node::one_node::claim(
+        &session,
+        "bridge",
+        &mocap_wire::keys::bridge_control(&config.rig),
+        Some(&mocap_wire::keys::bridge_status(&config.rig)),
+    )
+    .await?;
     let hub = Arc::new(Hub::new(config.rig.clone(), UtcClock::new(), config.history_for, config.history_max));
     let (log, log_thread) = match &config.log {
         Some(path) => {
@@ -236,6 +245,7 @@ pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: Cancel
         }
     })
     .await;
+    drop(claim);
     tracing::info!("sou-bridge stopped");
     Ok(())
 }

@@ -183,17 +183,27 @@ pub async fn get_all(session: &zenoh::Session, key: &str, payload: Option<&str>,
     Ok(out)
 }
 
-/// A controller's rule for the replies to a command on one exact key: a node answers a command once,
-/// so more than one reply, or replies from more than one replier, mean two nodes serve the key. The
-/// command has then already reached both; the point is that the operator is told, and that neither
-/// reply is taken for the answer.
+/// A controller's rule for the replies to a command (or a status query) on one exact key: a node
+/// answers such a query once, so more than one reply, or replies from more than one replier, mean two
+/// nodes serve the key. A command has then already reached both; the point is that the operator is
+/// told, and that neither reply is taken for the answer.
+pub fn one_reply(key: &str, replies: &[Reply]) -> anyhow::Result<()> {
+    check(key, replies, true)
+}
+
+/// [`one_reply`] for a key whose one node may send many replies (a bridge's history pages): only
+/// replies from more than one replier (Zenoh session and queryable) are refused.
 pub fn one_responder(key: &str, replies: &[Reply]) -> anyhow::Result<()> {
+    check(key, replies, false)
+}
+
+fn check(key: &str, replies: &[Reply], once: bool) -> anyhow::Result<()> {
     let repliers: BTreeSet<String> =
         replies.iter().map(|r| r.replier_id().map(|id| format!("{}/{}", id.zid(), id.eid())).unwrap_or_else(|| "?".into())).collect();
-    if replies.len() > 1 || repliers.len() > 1 {
+    if repliers.len() > 1 || (once && replies.len() > 1) {
         anyhow::bail!(
             "two nodes answer {key}: {} replies from {} (zid/entity); refusing to treat either reply as the answer. \
-             The command reached every one of them; stop the node that should not be there (one name, one node)",
+             A command reached every one of them; stop the node that should not be there (one name, one node)",
             replies.len(),
             repliers.into_iter().collect::<Vec<_>>().join(", ")
         );
@@ -253,12 +263,13 @@ mod tests {
         tokio::time::sleep(Duration::from_millis(300)).await;
         let one = get_all(&b, key, Some("reset all"), Duration::from_secs(2)).await.unwrap();
         assert_eq!(one.len(), 1);
-        one_responder(key, &one).expect("one node, one reply");
+        one_reply(key, &one).expect("one node, one reply");
         let qb = b.declare_queryable(key).callback(|q| { let _ = zenoh::Wait::wait(q.reply(q.key_expr().clone(), "b")); }).await.unwrap();
         tokio::time::sleep(Duration::from_millis(300)).await;
         let two = get_all(&b, key, Some("reset all"), Duration::from_secs(2)).await.unwrap();
         assert_eq!(two.len(), 2, "both queryables must be reached");
-        let e = format!("{:#}", one_responder(key, &two).unwrap_err());
+        let e = format!("{:#}", one_reply(key, &two).unwrap_err());
+        assert!(one_responder(key, &two).is_err(), "two sessions are two responders");
         assert!(e.contains("two nodes answer mocap/claimtest/bridge/control") && e.contains("refusing to treat either reply as the answer"), "{e}");
         drop((qa, qb));
         a.close().await.unwrap();

@@ -52,16 +52,26 @@ fn unix_us() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0)
 }
 
-async fn query(session: &zenoh::Session, key: &str, payload: Option<&str>) -> anyhow::Result<()> {
-    let mut get = session.get(key).timeout(Duration::from_secs(3));
-    if let Some(p) = payload {
-        get = get.payload(p.to_string());
+/// Queries `key` and prints every reply. `once`: the key is answered with one reply per node (a
+/// command, a status), so on an exact key two replies are two nodes.
+async fn query(session: &zenoh::Session, key: &str, payload: Option<&str>, once: bool) -> anyhow::Result<()> {
+    // Every reply from every queryable on the key: Zenoh's default consolidation keeps one reply per
+    // key, which would hide a second node answering the same exact key.
+    let replies = mocap_node::one_node::get_all(session, key, payload, Duration::from_secs(3)).await?;
+    if replies.is_empty() {
+        anyhow::bail!("no bridge answered on {key} within 3 s (is it running, and on this rig?)");
     }
-    let replies = get.await.map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
-    let mut any = false;
+    // One name, one node: on an exact key (a command, one bridge's status), two replies are two
+    // nodes, and neither is the answer. A wildcard key may be answered by many.
+    let path = key.split('?').next().unwrap_or(key);
+    let exact = zenoh::key_expr::KeyExpr::try_from(path).map(|k| !k.is_wild()).unwrap_or(false);
+    if exact && once {
+        mocap_node::one_node::one_reply(path, &replies)?;
+    } else if exact {
+        mocap_node::one_node::one_responder(path, &replies)?;
+    }
     let mut failed = false;
-    while let Ok(reply) = replies.recv_async().await {
-        any = true;
+    for reply in replies {
         let (text, ok) = match reply.result() {
             Ok(s) => (s.payload().try_to_string().map(|s| s.to_string()).unwrap_or_default(), true),
             Err(e) => (e.payload().try_to_string().map(|s| s.to_string()).unwrap_or_default(), false),
@@ -71,9 +81,6 @@ async fn query(session: &zenoh::Session, key: &str, payload: Option<&str>) -> an
             Ok(v) => println!("{}", serde_json::to_string_pretty(&v)?),
             Err(_) => println!("{text}"),
         }
-    }
-    if !any {
-        anyhow::bail!("no bridge answered on {key} within 3 s (is it running, and on this rig?)");
     }
     if failed {
         anyhow::bail!("the bridge refused the command");
@@ -92,15 +99,18 @@ async fn real_main() -> anyhow::Result<()> {
     let shutdown = mocap_node::shutdown_token()?;
     let session = cli.zenoh.open_until(&shutdown).await?;
     if let Some(key) = &cli.query {
-        return query(&session, key, cli.payload.as_deref()).await;
+        // A control or status key is answered once per node; other keys (history pages) may get many replies.
+        let path = key.split('?').next().unwrap_or(key);
+        let once = path.ends_with("/control") || path.ends_with("/status");
+        return query(&session, key, cli.payload.as_deref(), once).await;
     }
     if cli.status {
-        return query(&session, &keys::bridge_status(&cli.rig), None).await;
+        return query(&session, &keys::bridge_status(&cli.rig), None, true).await;
     }
     if let Some(cmd) = &cli.control {
         // A command goes to one bridge's exact control key (a wildcard query carries none).
         keys::check_chunk("--rig", &cli.rig).map_err(|e| anyhow::anyhow!("--control needs one rig: {e}"))?;
-        return query(&session, &keys::bridge_control(&cli.rig), Some(cmd)).await;
+        return query(&session, &keys::bridge_control(&cli.rig), Some(cmd), true).await;
     }
     let sub = session
         .declare_subscriber(keys::sou_all(&cli.rig))

@@ -6,6 +6,7 @@ mod blender;
 mod bridge;
 mod fuse;
 mod launch;
+mod one_node;
 mod python;
 mod recorder;
 mod secure;
