@@ -44,6 +44,10 @@ pub const MALFORMED_SHOWN: Duration = Duration::from_secs(10);
 const MAX_POSE_COUNT: usize = 4096;
 /// Most replies read from one query.
 pub const MAX_REPLIES: usize = 64;
+/// Most recorders or processors of one rig the studio follows.
+pub const MAX_NODES: usize = 16;
+/// How long a status poll waits for its replies.
+const POLL_TIMEOUT: Duration = Duration::from_secs(2);
 /// Warnings a peer can trigger are logged at most once per this window.
 pub const WARN_EVERY: Duration = Duration::from_secs(5);
 /// Pose frames older than this hand the 3D view to the units' own orientations.
@@ -646,7 +650,7 @@ impl Hub {
     async fn poll(self: &Arc<Hub>, rig: String) {
         let t0 = unix_us();
         let bridge_key = keys::bridge_status(&rig);
-        let bridge = query_all(&self.session, &bridge_key, None, Duration::from_secs(2), status::MAX_BRIDGE_STATUS).await;
+        let bridge = query_all(&self.session, &bridge_key, None, POLL_TIMEOUT, status::MAX_BRIDGE_STATUS).await;
         let t1 = unix_us();
         let prefix = keys::rig_prefix(&rig);
         let recorders = self.poll_nodes(
@@ -708,8 +712,11 @@ impl Hub {
     }
 
     /// Polls one kind of node of a rig: the status key first, else the `status` command on the
-    /// control key (nodes without a status key). A reply is kept only when it parses, its name is an
-    /// id, the key it came on covers that name's exact key, and no other reply has the same name.
+    /// control key (nodes without a status key). The wildcard query only finds the names claimed;
+    /// each is then asked on its own exact key (nodes reply on the key they were asked on), and kept
+    /// only when exactly one node answers there, with a reply that parses and names itself so. A
+    /// name that is no id, that no node answers for on its own key, or that two nodes answer for is
+    /// listed as malformed and never becomes part of a command's key.
     async fn poll_nodes<T>(
         &self,
         rig: &str,
@@ -720,54 +727,88 @@ impl Hub {
     ) -> Polled<T> {
         let mut via = "status";
         let mut asked = status_key("*");
-        let mut answers = query_all(&self.session, &asked, None, Duration::from_secs(2), status::MAX_NODE_STATUS).await;
+        let mut payload = None;
+        let mut answers = query_all(&self.session, &asked, None, POLL_TIMEOUT, status::MAX_NODE_STATUS).await;
         if answers.iter().all(|a| !a.ok) {
             via = "control";
             asked = control_key("*");
-            answers = query_all(&self.session, &asked, Some("status"), Duration::from_secs(2), status::MAX_NODE_STATUS).await;
+            payload = Some("status");
+            answers = query_all(&self.session, &asked, payload, POLL_TIMEOUT, status::MAX_NODE_STATUS).await;
         }
         let exact = |n: &str| if via == "status" { status_key(n) } else { control_key(n) };
-        let mut replies: Vec<T> = Vec::new();
+        let mut claimed: Vec<String> = Vec::new();
         for a in answers.into_iter().filter(|a| a.ok) {
             let key = a.key.clone().unwrap_or_else(|| asked.clone());
-            let parsed = parse(&a.bytes).and_then(|s| {
-                let n = exact(name(&s));
-                if !covers(&key, &n) {
-                    return Err(format!("names itself {:?}, but came on {key}, which does not cover {n}", name(&s)));
-                }
-                if replies.iter().any(|x| name(x) == name(&s)) {
-                    return Err(format!("a second node answers as {n} (one name, one node): ignored"));
-                }
-                Ok(s)
-            });
-            match parsed {
-                Ok(s) => replies.push(s),
+            match parse(&a.bytes) {
+                Ok(s) if claimed.contains(name(&s)) => {}
+                Ok(s) if claimed.len() < MAX_NODES => claimed.push(name(&s).clone()),
+                Ok(_) => {}
                 Err(e) => self.malformed(rig, Malformed::new(&key, e)),
+            }
+        }
+        let confirmations = futures::future::join_all(claimed.iter().map(|n| {
+            let k = exact(n);
+            async move {
+                let answers = query_all(&self.session, &k, payload, POLL_TIMEOUT, status::MAX_NODE_STATUS).await;
+                (k, answers)
+            }
+        }))
+        .await;
+        let mut replies: Vec<T> = Vec::new();
+        for (n, (k, answers)) in claimed.iter().zip(confirmations) {
+            let ok: Vec<&Answer> = answers.iter().filter(|a| a.ok).collect();
+            let verdict = match ok.as_slice() {
+                [] => Err(format!("a reply to {asked} names {n:?}, but nothing answers on {k}")),
+                [a] => parse(&a.bytes).and_then(|s| {
+                    if name(&s) != n {
+                        Err(format!("the node on {k} names itself {:?}", name(&s)))
+                    } else if !a.key.as_deref().is_some_and(|rk| covers(rk, &k)) {
+                        Err(format!("the reply for {k} came on {}", a.key.as_deref().unwrap_or("no key")))
+                    } else {
+                        Ok(s)
+                    }
+                }),
+                many => Err(format!("{} nodes answer {k} (one name, one node): none is trusted", many.len())),
+            };
+            match verdict {
+                Ok(s) => replies.push(s),
+                Err(e) => self.malformed(rig, Malformed::new(&k, e)),
             }
         }
         Polled { replies, via }
     }
 
-    /// Asks `mocap/*/bridge/status` once: every bridge that answers announces its rig.
+    /// Asks `mocap/*/bridge/status` once for rigs not known yet; each candidate is confirmed on its
+    /// own exact key (a reply to a wildcard query carries the wildcard as its key, so it cannot
+    /// tell whose it is) before its rig is announced.
     async fn discover(self: &Arc<Hub>) {
         let asked = keys::bridge_status("*");
-        for a in query_all(&self.session, &asked, None, Duration::from_secs(2), status::MAX_BRIDGE_STATUS).await {
+        let mut candidates: Vec<String> = Vec::new();
+        for a in query_all(&self.session, &asked, None, POLL_TIMEOUT, status::MAX_BRIDGE_STATUS).await {
             if !a.ok {
                 continue;
             }
-            let key = a.key.unwrap_or_else(|| asked.clone());
-            let refused = match BridgeStatus::parse_any(&a.bytes) {
-                Ok(s) if covers(&key, &keys::bridge_status(&s.rig)) => {
-                    self.announce_rig(&s.rig, |_| ());
-                    continue;
+            match BridgeStatus::parse_any(&a.bytes) {
+                Ok(s) if !self.knows_rig(&s.rig) && !candidates.contains(&s.rig) && candidates.len() < MAX_RIGS => candidates.push(s.rig),
+                Ok(_) => {}
+                Err(e) => {
+                    // A rig not yet known has no panel to show this in: logged only.
+                    lock(&self.stats).malformed += 1;
+                    if let Some(n) = self.warn_malformed.admit() {
+                        let m = Malformed::new(a.key.as_deref().unwrap_or(&asked), e);
+                        tracing::warn!("malformed status from {}: {} (+{n} more since the last such warning)", m.key, m.error);
+                    }
                 }
-                Ok(s) => Malformed::new(&key, format!("names rig {:?}, not its key's", s.rig)),
-                Err(e) => Malformed::new(&key, e),
-            };
-            // A rig not yet known has no panel to show this in: logged only.
-            lock(&self.stats).malformed += 1;
-            if let Some(n) = self.warn_malformed.admit() {
-                tracing::warn!("malformed status from {}: {} (+{n} more since the last such warning)", refused.key, refused.error);
+            }
+        }
+        for rig in candidates {
+            let k = keys::bridge_status(&rig);
+            let answers = query_all(&self.session, &k, None, POLL_TIMEOUT, status::MAX_BRIDGE_STATUS).await;
+            let confirmed = answers.iter().filter(|a| a.ok).any(|a| BridgeStatus::parse(&a.bytes, &rig).is_ok());
+            if confirmed {
+                self.announce_rig(&rig, |_| ());
+            } else if let Some(n) = self.warn_malformed.admit() {
+                tracing::warn!("a reply to {asked} named rig {rig:?}, but {k} does not confirm it: ignored (+{n} more)");
             }
         }
     }
