@@ -476,3 +476,245 @@ async fn studio_in_a_real_browser() {
     assert_eq!(r["replies"][0]["body"]["tpose_seconds"], 2.0, "{r}");
 
 }
+
+// ---- issue 24: a hostile node's status replies, in a real browser ----------------------------
+
+/// What one hostile queryable saw: the payload of every query that reached it.
+type Seen = std::sync::Arc<std::sync::Mutex<Vec<String>>>;
+
+/// A hostile node's queryable on `key`: answers every query with `body()` on the query's own key (as
+/// the real nodes do), or not at all when `body` is `None`; records every query's payload.
+async fn hostile(session: &zenoh::Session, key: String, body: Option<fn() -> String>) -> (zenoh::query::Queryable<()>, Seen) {
+    let seen: Seen = Default::default();
+    let s = seen.clone();
+    let q = session
+        .declare_queryable(key)
+        .callback(move |query| {
+            let p = query.payload().map(|p| p.try_to_string().map(|t| t.to_string()).unwrap_or_else(|_| "(binary)".into()));
+            s.lock().unwrap().push(p.unwrap_or_default());
+            if let Some(body) = body {
+                tokio::spawn(async move {
+                    let _ = query.reply(query.key_expr().clone(), body()).await;
+                });
+            }
+        })
+        .await
+        .unwrap();
+    (q, seen)
+}
+
+/// The status line and headers of `GET path` (lower-case names), read up to the blank line.
+async fn http_head(port: u16, path: &str) -> (String, HashMap<String, String>) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut c = tokio::net::TcpStream::connect(("127.0.0.1", port)).await.expect("connect to the studio");
+    c.write_all(format!("GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\n\r\n").as_bytes()).await.unwrap();
+    let mut out = Vec::new();
+    let mut buf = [0u8; 8192];
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
+    while !out.windows(4).any(|w| w == b"\r\n\r\n") {
+        match tokio::time::timeout_at(deadline, c.read(&mut buf)).await {
+            Ok(Ok(n)) if n > 0 => out.extend_from_slice(&buf[..n]),
+            other => panic!("GET {path}: no complete head ({other:?}): {:?}", String::from_utf8_lossy(&out)),
+        }
+    }
+    let text = String::from_utf8_lossy(&out).to_string();
+    let head = text.split("\r\n\r\n").next().unwrap();
+    let mut lines = head.lines();
+    let status = lines.next().unwrap_or("").to_string();
+    let headers = lines.filter_map(|l| l.split_once(':')).map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string())).collect();
+    (status, headers)
+}
+
+fn bridge_status_reply() -> String {
+    json!({
+        "rig": "hostile", "now_us": unix_now_us(),
+        // A stray port (no SOU): shown in #ports, path and state from the network.
+        "ports": [{"path": "<img src=x onerror=\"window.pwned=1;document.title='pwned'\">", "state": "<script>window.pwned=2</script>"}],
+        "sous": [{"sou": "N0", "sensors": [{"node": "N0_0", "clipped_acc": "<img src=x onerror=\"window.pwned=3\">", "clipped_gyr": 1, "mag_disturbance": true}]}],
+    })
+    .to_string()
+}
+
+fn unix_now_us() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_micros() as u64
+}
+
+fn wildcard_recorder_reply() -> String {
+    r#"{"ok":true,"recorder":"*","recording":true,"session":"x","annotations":"<img src=x onerror=\"window.pwned=4\">"}"#.to_string()
+}
+
+fn rec2_reply() -> String {
+    json!({"ok": true, "recorder": "rec2", "recording": true, "session": "<svg onload=\"window.pwned=5\">",
+        "start_us": unix_now_us() - 3_000_000, "annotations": "<img src=x onerror=\"window.pwned=6\">",
+        "streams": [{"received": "<b>7</b>"}]})
+    .to_string()
+}
+
+fn p1_reply() -> String {
+    json!({"ok": true, "name": "p1", "output": "mocap/hostile", "frames": "<img src=x onerror=\"window.pwned=8\">", "calibrated": true}).to_string()
+}
+
+fn big_reply() -> String {
+    format!("{{\"ok\":true,\"name\":\"big\",\"pad\":\"{}\"}}", "x".repeat(300_000))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn studio_shows_hostile_status_replies_as_text_in_a_real_browser() {
+    if chromium().is_none() {
+        println!("SKIP studio_shows_hostile_status_replies_as_text_in_a_real_browser: no chromium (apt-get install chromium chromium-driver; deploy/install-test-deps.sh installs it)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (session, loc) = loopback_session().await;
+    let rig = "hostile";
+    let prefix = keys::rig_prefix(rig);
+    // The hostile node answers before the studio starts, so the studio's first poll finds it.
+    let (_b, bridge_seen) = hostile(&session, keys::bridge_status(rig), Some(bridge_status_reply)).await;
+    let (_w, _) = hostile(&session, keys::recorder_status(rig, "evil"), Some(wildcard_recorder_reply)).await;
+    let (_r, _) = hostile(&session, keys::recorder_status(rig, "rec2"), Some(rec2_reply)).await;
+    let (_p, _) = hostile(&session, keys::processor_status(&prefix, "p1"), Some(p1_reply)).await;
+    let (_g, _) = hostile(&session, keys::processor_status(&prefix, "big"), Some(big_reply)).await;
+    // A recorder that never answered status: no command may ever reach it (nor a wildcard key).
+    let (_v, victim) = hostile(&session, keys::recorder_control(rig, "victim"), None).await;
+
+    let http = unused_port();
+    let listen = format!("127.0.0.1:{http}");
+    let studio = Proc::start(
+        "mocap-studio",
+        &["--rig", rig, "--listen", &listen, "--connect", &loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"],
+        d,
+    );
+    let up = eventually(Duration::from_secs(30), || async move { http_get(http, "/healthz").await.filter(|b| b.contains("ok")) }).await;
+    assert!(up.is_some(), "mocap-studio never answered /healthz: {}", studio.stderr_text());
+
+    let (_browser, mut cdp) = open_browser(&format!("http://127.0.0.1:{http}/")).await;
+    cdp.until("the studio connected", "window.studio && window.studio.state.connected", Duration::from_secs(30)).await;
+    // The panel with every hostile reply in it: the stray port, N0's sensor, rec2, p1 and the refusals.
+    let ready = "(() => { const t = (id) => document.getElementById(id).textContent; \
+        return t('recorders').includes('rec2') && t('processors').includes('p1') && t('ports').includes('port ') \
+        && t('malformed').includes('recorder/*/status') && t('malformed').includes('more than') \
+        && !!document.querySelector('tr.sensor[data-node=\"N0_0\"] .fusion') \
+        && document.querySelector('tr.sensor[data-node=\"N0_0\"] .fusion').textContent.includes('clipped'); })()";
+    let shown = Instant::now();
+    let r = tokio::time::timeout(Duration::from_secs(60), cdp.until("the hostile replies in the panel", ready, Duration::from_secs(50))).await;
+    if r.is_err() {
+        let p = cdp.eval("JSON.stringify(window.studio.panel())").await;
+        panic!("the page never showed the hostile replies; the last panel: {p}\nstudio: {}", studio.stderr_text());
+    }
+    println!("the panel showed the hostile replies {:?} after the page connected", shown.elapsed());
+    assert!(!bridge_seen.lock().unwrap().is_empty());
+    // Give any injected handler its chance: an <img src=x> fails to load asynchronously, and
+    // several panels (10 Hz, polls 1 Hz) replace the DOM meanwhile.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+
+    // 1. No script ran.
+    let v = cdp.eval("JSON.stringify({pwned: window.pwned === undefined ? null : window.pwned, title: document.title})").await;
+    let v: Value = serde_json::from_str(v.as_str().unwrap()).unwrap();
+    assert_eq!(v["pwned"], Value::Null, "a payload from a status reply ran as script: window.pwned = {}", v["pwned"]);
+    assert_eq!(v["title"], "mocap-studio", "a payload from a status reply changed the title");
+
+    // 2. The text is shown as text, not markup.
+    let ports = cdp.eval("document.getElementById('ports').textContent").await;
+    let ports = ports.as_str().unwrap().to_string();
+    assert!(ports.contains("port <img src=x onerror=\"window.pwned=1;document.title='pwned'\">: ?"), "the stray port's path is not shown as text (the unknown state as ?): {ports:?}");
+    assert!(!ports.contains("<script>"), "an unknown port state was shown: {ports:?}");
+    assert_eq!(cdp.eval("document.querySelector('#ports img') === null && document.querySelectorAll('#ports *').length === document.querySelectorAll('#ports > div').length").await, true,
+        "#ports holds elements other than its text lines: {}", cdp.eval("document.getElementById('ports').innerHTML").await);
+    // The page's own body has one module script and canvases; nothing else may appear.
+    let foreign = cdp.eval("[...document.querySelectorAll('body img, body svg, body iframe, body object, body embed, body script:not([type=module]):not([type=importmap])')].map(e => e.outerHTML)").await;
+    assert_eq!(foreign, json!([]), "markup from a status reply became elements");
+    let scripts = cdp.eval("[...document.querySelectorAll('script')].map(s => s.type + ':' + (s.getAttribute('src') || 'inline'))").await;
+    assert_eq!(scripts, json!(["importmap:inline", "module:app.js"]), "scripts in the page");
+    let html = cdp.eval("document.body.innerHTML").await;
+    let html = html.as_str().unwrap();
+    for m in ["<img", "<svg", "<script>window", "<b>7"] {
+        // Text nodes serialise `<` as `&lt;`: a raw `<img` means markup got in.
+        assert!(!html.contains(m), "{m} in the page's markup");
+    }
+    assert!(html.contains("&lt;img src=x onerror="), "the stray port's path is not in the page as escaped text");
+    let fusion = cdp.eval("document.querySelector('tr.sensor[data-node=\"N0_0\"] .fusion').textContent").await;
+    assert!(fusion.as_str().unwrap().contains("mag disturbed") && fusion.as_str().unwrap().contains("clipped acc 0 gyr 1"),
+        "N0_0: the hostile clipped_acc is dropped, the numbers kept: {fusion}");
+    let procs = cdp.eval("document.getElementById('processors').textContent").await;
+    assert!(procs.as_str().unwrap().contains("p1 → mocap/hostile (the pose shown): calibrated, – frames"), "{procs}");
+    assert!(!procs.as_str().unwrap().contains("big"), "the oversized processor is shown: {procs}");
+
+    // 3. The refusals are listed as text, naming the key they came on.
+    let malformed = cdp.eval("[...document.querySelectorAll('#malformed > div')].map(e => e.textContent)").await;
+    let malformed: Vec<String> = malformed.as_array().unwrap().iter().map(|m| m.as_str().unwrap().to_string()).collect();
+    println!("#malformed: {malformed:#?}");
+    let wild = format!("malformed status from {}: ", keys::recorder_status(rig, "*"));
+    assert!(malformed.iter().any(|m| m.starts_with(&wild) && m.contains("recorder \"*\"")), "the wildcard recorder is not listed as malformed: {malformed:#?}");
+    let big = format!("malformed status from {}: ", keys::processor_status(&prefix, "*"));
+    assert!(malformed.iter().any(|m| m.starts_with(&big) && m.contains("more than")), "the oversized reply is not listed as malformed: {malformed:#?}");
+    assert!(malformed.iter().all(|m| !m.contains("<img") && !m.contains("pwned")), "a refusal quotes the hostile payload: {malformed:#?}");
+    assert_eq!(cdp.eval("document.querySelectorAll('#malformed *').length === document.querySelectorAll('#malformed > div.bad').length").await, true);
+
+    // 4. One recorder, rec2, its hostile fields dropped.
+    let recs = cdp.eval("[...document.querySelectorAll('#recorders .rec')].map(e => [e.dataset.recorder, e.textContent])").await;
+    assert_eq!(recs.as_array().unwrap().len(), 1, "{recs}");
+    assert_eq!(recs[0][0], "rec2", "{recs}");
+    let row = recs[0][1].as_str().unwrap();
+    assert!(row.starts_with("rec2 ● REC ") && row.contains("received 0") && row.contains("marks 0"), "{row:?}");
+    assert!(!row.contains('*') && !row.contains('<') && !row.contains("svg"), "{row:?}");
+    assert_eq!(cdp.eval("[...document.querySelectorAll('#recorders *')].every(e => ['DIV', 'B', 'SPAN'].includes(e.tagName))").await, true);
+
+    // The screenshot shows the refusals and the stray port (below the unit table).
+    cdp.eval("document.getElementById('malformed').scrollIntoView({block: 'center'})").await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let shot = cdp.call("Page.captureScreenshot", json!({"format": "png"})).await;
+    let png = base64_decode(shot["data"].as_str().unwrap());
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let path = artefact("studio-hostile.png");
+    std::fs::write(&path, &png).unwrap();
+    println!("screenshot: {} ({} bytes)", path.display(), png.len());
+
+    // 5. Mark and Stop, clicked: sent to rec2's exact control key only (nobody serves it).
+    cdp.until("Mark enabled (rec2 says it records)", "!document.getElementById('rec-mark').disabled && !document.getElementById('rec-stop').disabled", Duration::from_secs(10)).await;
+    // Real clicks land where the element is on screen: bring the controls back into view.
+    cdp.eval("document.getElementById('recording').scrollIntoView({block: 'center'})").await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    cdp.click("#mark-text").await;
+    cdp.call("Input.insertText", json!({"text": "<img src=x onerror=\"window.pwned=9\">"})).await;
+    cdp.click("#rec-mark").await;
+    let exact = keys::recorder_control(rig, "rec2");
+    for cmd in ["record_mark", "record_stop"] {
+        if cmd == "record_stop" {
+            cdp.click("#rec-stop").await;
+        }
+        let r = cdp.until(&format!("the {cmd} reply"), &format!("window.studio.replies.find(r => r.cmd === '{cmd}')"), Duration::from_secs(20)).await;
+        assert_eq!(r["ok"], false, "nobody serves {exact}: {r}");
+        let e = r["error"].as_str().unwrap_or("");
+        assert!(e.contains("no answer") && e.contains(&exact), "{cmd}: {r}");
+        assert!(!e.contains('*') && !e.contains("victim") && !e.contains("evil"), "{cmd} went elsewhere: {r}");
+        assert_eq!(r["replies"], json!([]), "{r}");
+    }
+    assert_eq!(cdp.eval("window.studio.replies.length").await, 2);
+    // The victim: no command reached it (the studio's own status fallback, `status` on
+    // recorder/*/control, is asked only when no recorder answers its status key; counted apart).
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let seen = victim.lock().unwrap().clone();
+    let commands: Vec<&String> = seen.iter().filter(|p| p.as_str() != "status").collect();
+    assert!(commands.is_empty(), "commands reached {}: {commands:?}", keys::recorder_control(rig, "victim"));
+    println!("{} received {} queries (status fallback polls only)", keys::recorder_control(rig, "victim"), seen.len());
+    let v = cdp.eval("JSON.stringify({pwned: window.pwned === undefined ? null : window.pwned, title: document.title})").await;
+    assert_eq!(v, json!(r#"{"pwned":null,"title":"mocap-studio"}"#), "after the clicks");
+    let log = cdp.eval("document.getElementById('log').textContent").await;
+    assert!(log.as_str().unwrap().contains("record_mark @hostile: no answer"), "{log}");
+
+    // 6. The headers, on the page and on a refusal.
+    for p in ["/", "/app.js", "/no-such-page"] {
+        let (status, h) = http_head(http, p).await;
+        let csp = h.get("content-security-policy").unwrap_or_else(|| panic!("GET {p} ({status}): no CSP: {h:?}"));
+        assert!(!csp.contains("unsafe-inline") && !csp.contains("unsafe-eval") && csp.contains("script-src 'self'"), "GET {p}: {csp}");
+        assert!(csp.contains("frame-ancestors 'none'"), "GET {p}: {csp}");
+        assert_eq!(h.get("x-frame-options").map(String::as_str), Some("DENY"), "GET {p} ({status}): {h:?}");
+        assert_eq!(h.get("x-content-type-options").map(String::as_str), Some("nosniff"), "GET {p}: {h:?}");
+        if p == "/" {
+            assert!(status.contains(" 200 "), "GET /: {status}");
+        }
+    }
+    let stderr = studio.stderr_text();
+    assert!(!stderr.contains("panicked"), "the studio panicked: {stderr}");
+}
