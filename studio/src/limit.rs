@@ -37,7 +37,8 @@ pub struct Limits {
     /// Control commands of all connections together.
     pub global_commands_per_s: f64,
     pub global_command_burst: f64,
-    /// Messages of any kind from one WebSocket (pings, acks, selects …): rate and burst.
+    /// Messages of any kind from one WebSocket (pings, acks, selects …): rate and burst. The page
+    /// acknowledges every message it handles (up to `pose_hz` + `panel_hz` a second, 70 by default).
     pub messages_per_s: f64,
     pub message_burst: f64,
     /// `reset all` and `tpose` of one rig: at most one per this.
@@ -61,8 +62,8 @@ impl Default for Limits {
             command_burst: 8.0,
             global_commands_per_s: 10.0,
             global_command_burst: 20.0,
-            messages_per_s: 50.0,
-            message_burst: 100.0,
+            messages_per_s: 300.0,
+            message_burst: 600.0,
             drastic_every: Duration::from_secs(1),
             wrong_token_burst: 5.0,
             wrong_token_every: Duration::from_secs(5),

@@ -764,7 +764,7 @@ async fn commands_are_rate_limited_and_drastic_ones_once_a_second() {
     assert!(ran >= 4 && ran <= 10, "{ran} ran");
     assert!(limited >= 20, "{limited} refused");
     // A flood of messages of any kind is refused too, with one error a second, not one per message.
-    for _ in 0..500 {
+    for _ in 0..3000 {
         ws.send(Message::Text(r#"{"cmd":"ping","t":1}"#.into())).await.unwrap();
     }
     let mut pongs = 0;
@@ -781,9 +781,9 @@ async fn commands_are_rate_limited_and_drastic_ones_once_a_second() {
     let (_, stats) = http_get(s.addr, "/stats", &[]).await;
     let stats: Value = serde_json::from_str(stats.split("\r\n\r\n").nth(1).unwrap()).unwrap();
     let refused = stats["refused"]["messages"].as_u64().unwrap();
-    println!("of 500 pings at once: {pongs} answered, {refused} refused by the message rate, {floods} flood errors seen");
-    assert!(pongs <= 110, "{pongs} pongs");
-    assert!(refused >= 350, "{refused} refused");
+    println!("of 3000 pings at once: {pongs} answered, {refused} refused by the message rate, {floods} flood errors seen");
+    assert!(pongs <= 700, "{pongs} pongs");
+    assert!(refused >= 1500, "{refused} refused");
     // One error a second at most (it shares the page's bounded reply queue, so it may be dropped).
     assert!(floods <= 4, "{floods} flood errors");
 }

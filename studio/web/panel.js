@@ -30,7 +30,7 @@ function rejected(port) {
 function fusion(f) {
   if (!f) return [];
   const bits = [];
-  bits.push(f.rest ? 'rest' : 'moving');
+  if (f.rest === true || f.rest === false) bits.push(f.rest ? 'rest' : 'moving');
   if (Array.isArray(f.bias_dps)) bits.push(`bias ${f.bias_dps.map((b) => fmt(b, 2)).join('/')} °/s`);
   if (f.mag_disturbance) bits.push(el('span', 'warn', 'mag disturbed'));
   if (f.clipped_acc || f.clipped_gyr) bits.push(el('span', 'bad', `clipped acc ${fmt(f.clipped_acc ?? 0)} gyr ${fmt(f.clipped_gyr ?? 0)}`));
