@@ -508,7 +508,8 @@ async fn every_response_carries_the_security_headers_and_healthz_checks_the_host
     let token = "e7c2a94f0b3d5816af2c9e7b4d1a3f60";
     let s = studio("ws8", Some(token)).await;
     let a = s.addr;
-    let cases: Vec<(&str, String, Vec<(&str, &str)>, u16)> = vec![
+    type Case<'a> = (&'a str, String, Vec<(&'a str, &'a str)>, u16);
+    let cases: Vec<Case> = vec![
         ("healthz", "/healthz".into(), vec![], 200),
         ("healthz from a rebinding page", "/healthz".into(), vec![("Host", "rebound.example:8080")], 403),
         ("page without token", "/".into(), vec![], 401),
@@ -761,7 +762,7 @@ async fn commands_are_rate_limited_and_drastic_ones_once_a_second() {
         }
     }
     println!("of 30 commands at once: {ran} ran, {limited} refused by the rate limit");
-    assert!(ran >= 4 && ran <= 10, "{ran} ran");
+    assert!((4..=10).contains(&ran), "{ran} ran");
     assert!(limited >= 20, "{limited} refused");
     // A flood of messages of any kind is refused too, with one error a second, not one per message.
     for _ in 0..3000 {
