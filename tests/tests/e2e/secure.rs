@@ -169,6 +169,14 @@ fn run_bin(name: &str, args: &[&str]) -> (bool, String) {
     (o.status.success(), format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr)))
 }
 
+/// One name, one node: a second process with the same identity, serving the same control key, must
+/// refuse to start (the claim-* rules let it ask for the first one's liveliness token and see it).
+fn assert_second_refused(name: &str, args: &[&str], key: &str) {
+    let o = Command::new(bin(name)).args(args).env("RUST_LOG", "warn").stdin(std::process::Stdio::null()).output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(!o.status.success() && text.contains(&format!("another node already serves {key}")), "a second {name} on {key} was not refused: {text}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn roles_hold_for_every_identity() {
     if openssl_missing() {
@@ -232,6 +240,19 @@ async fn roles_hold_for_every_identity() {
             panic!("{k} did not answer; recorder:\n{}\nsmooth:\n{}\ntpose:\n{}", recorder.stderr_text(), smooth.stderr_text(), tpose.stderr_text())
         });
     }
+
+    // One name, one node: a second recorder and a second processor with the right identities (the
+    // ACL allows them) refuse to start beside the running ones. (Run to completion with a timeout.)
+    let second_out = d.join("second");
+    let rec_args = ["run", "-c", &cfg("recorder"), "--out", second_out.to_str().unwrap(), "--rig", rig, "--recorder", "recorder"];
+    let tpose_args = ["stream", "-c", &cfg("tpose"), "--rig", rig, "--name", "tpose", "--input", &format!("mocap/{rig}/smooth/pose"),
+                      "--output", &format!("mocap/{rig}"), "--body", &two_unit_body(d)];
+    let (ra, ta) = (rec_args.map(String::from), tpose_args.map(String::from));
+    let two = tokio::task::spawn_blocking(move || {
+        assert_second_refused("mocap-record", &ra.iter().map(String::as_str).collect::<Vec<_>>(), &format!("mocap/{rig}/recorder/recorder/control"));
+        assert_second_refused("mocap-process", &ta.iter().map(String::as_str).collect::<Vec<_>>(), &format!("mocap/{rig}/processor/tpose/control"));
+    });
+    tokio::time::timeout(Duration::from_secs(60), two).await.expect("a second node neither refused nor stopped").unwrap();
 
     // Allowed: the operator starts a session with the real command-line client.
     let (ok, text) = run_bin("mocap-record", &["ctl", "-c", &cfg("operator"), "--rig", rig, "--recorder", "recorder", "start", "s1"]);
@@ -505,6 +526,15 @@ async fn per_rig_identities_stay_in_their_rig() {
     for k in [ka, kb] {
         eventually(Duration::from_secs(30), || query_json(&operator, k, None)).await.unwrap_or_else(|| panic!("{k}: {}{}", ra.stderr_text(), rb.stderr_text()));
     }
+    // One name, one node, per rig: a second recorder-alice and a second bridge for bob refuse.
+    let (c1, c2, out2) = (cfg("recorder-alice"), cfg("bridge-bob"), d.join("sa2").to_str().unwrap().to_string());
+    let none = format!("{}/none/ttySOU*", d.display());
+    let two = tokio::task::spawn_blocking(move || {
+        assert_second_refused("mocap-record", &["run", "-c", &c1, "--out", &out2, "--rig", "alice", "--recorder", "recorder-alice"],
+            "mocap/alice/recorder/recorder-alice/control");
+        assert_second_refused("sou-bridge", &["-c", &c2, "--rig", "bob", "--port", &none], "mocap/bob/bridge/control");
+    });
+    tokio::time::timeout(Duration::from_secs(60), two).await.expect("a second node neither refused nor stopped").unwrap();
     let wa = client(&certs, "watch-alice", &[]).await.unwrap();
     let rec_a = client(&certs, "recorder-alice", &[]).await.unwrap();
     let alice_seen = watch(&wa, "mocap/alice/sou/*").await;
