@@ -9,6 +9,7 @@
 //! Raw-mode (v3) sessions: [`raw_session`] reads their raw channels in bounded memory;
 //! [`session_fuse`] fuses them again into a new session, [`session_magcal`] fits the magnetometer
 //! calibration file from a recorded figure 8; [`raw_synth`] renders synthetic raw units for tests.
+//! [`heading`] corrects the heading of hinge joints (elbows, knees) from the joint constraint.
 //! [`bounded`] runs `run`'s stages and `summary` over a log of any length in bounded memory, with
 //! the same output bytes (several passes over the file instead of holding it).
 //!
@@ -24,6 +25,7 @@ pub mod bounded;
 pub mod clean;
 pub mod error_budget;
 pub mod fuse;
+pub mod heading;
 pub mod interp;
 pub mod live;
 pub mod output;
