@@ -758,7 +758,7 @@ pub fn correct_hinge(settings: &HeadingSettings, axes: HingeAxes, input: HingeIn
     let dt = (input.t[n - 1] - input.t[0]) / (n - 1) as f64;
     for (i, w) in input.t.windows(2).enumerate() {
         let step = w[1] - w[0];
-        if !(dt > 0.0) || (step - dt).abs() > TIME_STEP_TOLERANCE * dt {
+        if dt <= 0.0 || (step - dt).abs() > TIME_STEP_TOLERANCE * dt {
             return Err(HeadingError::NonUniformTime { index: i + 1, step, expected: dt });
         }
     }

@@ -18,3 +18,5 @@ mod vqf_broad;
 mod session;
 #[path = "suite/bounded.rs"]
 mod bounded;
+#[path = "suite/heading_qmt.rs"]
+mod heading_qmt;
