@@ -55,10 +55,10 @@ fi
 # vqf 2.1.2: the VQF authors' implementation (online VQF and offlineVQF), for mocap-fusion's and
 # mocap-process's VQF tests.
 ref_venv="$venvs/ref"
-if ! "$ref_venv/bin/python" -c "import ahrs, numpy, scipy, bvh, vqf, importlib.metadata as m, sys; sys.exit(m.version('vqf') != '2.1.2')" >/dev/null 2>&1; then
+if ! "$ref_venv/bin/python" -c "import ahrs, numpy, scipy, bvh, vqf, qmt, importlib.metadata as m, sys; sys.exit(m.version('vqf') != '2.1.2' or m.version('qmt') != '0.2.4')" >/dev/null 2>&1; then
   echo "install-test-deps: ahrs==0.4.0, numpy, scipy, bvh==0.3, vqf==2.1.2 into $ref_venv"
   "$py" -m venv "$ref_venv"
-  "$ref_venv/bin/pip" install -q --disable-pip-version-check ahrs==0.4.0 numpy scipy bvh==0.3 vqf==2.1.2
+  "$ref_venv/bin/pip" install -q --disable-pip-version-check ahrs==0.4.0 numpy scipy bvh==0.3 vqf==2.1.2 qmt==0.2.4
 fi
 
 # The Python package's tests (python/tests): pytest, Zenoh, MCAP, pandas, matplotlib, an OSC receiver,
