@@ -11,6 +11,20 @@
 //!
 //! Invariants of a constructed [`Body`]: ids are unique and well formed, there is one anchor, every
 //! parent exists, there is no cycle, and [`Body::nodes`] is in topological order (parents first).
+//!
+//! **Joints.** A body file may describe the joint between each node and its parent (`"joints"`, one
+//! entry per non-anchor node, keyed by the child node): `"type": "hinge"` with an `"axis"` (body
+//! frame, T-pose, positive rotation about it flexes the joint), or `"type": "ball"` with no axis.
+//! Hinges are what the heading correction uses (`mocap_process::heading`): the child's heading
+//! follows its parent's through the axis. The field is optional; a body without it loads and
+//! reports [`NO_JOINTS_NOTE`] ([`Body::joints_note`]); a body with it must give every non-anchor node
+//! exactly one joint. The built-in body: knees are hinges about +y (the leg hangs along −z; flexion
+//! swings the shank back); elbows are hinges about the vertical, +z for the right and −z for the
+//! left, because the T-pose is taken with the elbow crease facing forward (palms forward, or palms
+//! down by pronating the forearm, which turns the forearm about its own length and leaves the
+//! elbow's axis where it is): bending the elbows from that pose swings the forearms forward in the
+//! horizontal plane. A T-pose with the palms up (upper arm rotated outwards, crease up) would turn
+//! that axis to ∓x. Shoulders, hips, spine, neck and head are ball joints.
 
 pub mod rotation;
 
@@ -57,6 +71,47 @@ struct BodyFile {
     #[serde(default)]
     description: String,
     nodes: Vec<Node>,
+    #[serde(default)]
+    joints: Option<Vec<JointSpec>>,
+}
+
+/// A joint as written in a body file (validated into a [`Joint`]).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct JointSpec {
+    node: String,
+    #[serde(rename = "type")]
+    kind: String,
+    #[serde(default)]
+    axis: Option<[f64; 3]>,
+}
+
+/// What [`Body::joints_note`] says of a body without a joints description.
+pub const NO_JOINTS_NOTE: &str = "no joints: no heading correction possible";
+
+/// The kind of joint between a node and its parent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum JointKind {
+    /// One degree of freedom about `axis` (unit, body frame at the T-pose; positive flexes).
+    Hinge { axis: [f64; 3] },
+    /// Three rotational degrees of freedom.
+    Ball,
+}
+
+/// The joint between node `node` and its parent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Joint {
+    pub node: String,
+    pub kind: JointKind,
+}
+
+impl Joint {
+    fn to_spec(&self) -> JointSpec {
+        match self.kind {
+            JointKind::Hinge { axis } => JointSpec { node: self.node.clone(), kind: "hinge".into(), axis: Some(axis) },
+            JointKind::Ball => JointSpec { node: self.node.clone(), kind: "ball".into(), axis: None },
+        }
+    }
 }
 
 /// A validated body tree.
@@ -69,6 +124,9 @@ pub struct Body {
     index: HashMap<String, usize>,
     #[serde(skip)]
     parents: Vec<Option<usize>>,
+    /// Per node (index as [`Body::nodes`]; `None` for the anchor), when the body describes joints.
+    #[serde(skip)]
+    joints: Option<Vec<Option<Joint>>>,
 }
 
 /// What is wrong with a body description; every variant names where.
@@ -92,6 +150,8 @@ pub enum BodyError {
     Cycle { origin: String, nodes: Vec<String> },
     #[error("{origin}: node {id:?}: {what}")]
     BadGeometry { origin: String, id: String, what: String },
+    #[error("{origin}: joint of node {node:?}: {what}")]
+    BadJoint { origin: String, node: String, what: String },
 }
 
 /// Splits `N1_0` into (`N1`, 0).
@@ -132,7 +192,72 @@ impl Body {
     pub fn from_json_str(text: &str, origin: &str) -> Result<Body, BodyError> {
         let file: BodyFile =
             serde_json::from_str(text).map_err(|source| BodyError::Json { origin: origin.into(), source })?;
-        Body::new(file.name, file.description, file.nodes, origin)
+        let body = Body::new(file.name, file.description, file.nodes, origin)?;
+        match file.joints {
+            Some(specs) => body.with_joints(&specs, origin),
+            None => Ok(body),
+        }
+    }
+
+    /// Attaches and validates a joints description: one joint per non-anchor node.
+    fn with_joints(mut self, specs: &[JointSpec], origin: &str) -> Result<Body, BodyError> {
+        let err = |node: &str, what: String| BodyError::BadJoint { origin: origin.into(), node: node.into(), what };
+        let mut joints: Vec<Option<Joint>> = vec![None; self.nodes.len()];
+        for spec in specs {
+            let Some(i) = self.index_of(&spec.node) else {
+                return Err(err(&spec.node, "no such node in this body".into()));
+            };
+            if self.parents[i].is_none() {
+                return Err(err(&spec.node, "the anchor has no parent, so no joint".into()));
+            }
+            if joints[i].is_some() {
+                return Err(err(&spec.node, "listed twice".into()));
+            }
+            let kind = match (spec.kind.as_str(), spec.axis) {
+                ("hinge", Some(axis)) => {
+                    let norm = axis.iter().map(|v| v * v).sum::<f64>().sqrt();
+                    if !norm.is_finite() || norm < 1e-9 {
+                        return Err(err(&spec.node, format!("hinge axis {axis:?} must be finite and non-zero")));
+                    }
+                    JointKind::Hinge { axis: axis.map(|v| v / norm) }
+                }
+                ("hinge", None) => return Err(err(&spec.node, "a hinge needs an \"axis\" (body frame, T-pose)".into())),
+                ("ball", None) => JointKind::Ball,
+                ("ball", Some(_)) => return Err(err(&spec.node, "a ball joint has no axis; give none, or make it a hinge".into())),
+                (other, _) => return Err(err(&spec.node, format!("unknown type {other:?} (hinge or ball)"))),
+            };
+            joints[i] = Some(Joint { node: spec.node.clone(), kind });
+        }
+        if let Some(i) = (0..self.nodes.len()).find(|&i| self.parents[i].is_some() && joints[i].is_none()) {
+            return Err(err(&self.nodes[i].id, "missing: \"joints\" must describe every node but the anchor".into()));
+        }
+        self.joints = Some(joints);
+        Ok(self)
+    }
+
+    /// The joint between node `i` and its parent; `None` for the anchor or a body without joints.
+    pub fn joint(&self, i: usize) -> Option<&Joint> {
+        self.joints.as_ref()?.get(i)?.as_ref()
+    }
+
+    /// Whether the body describes its joints.
+    pub fn has_joints(&self) -> bool {
+        self.joints.is_some()
+    }
+
+    /// The hinges: (node index, unit axis in the body frame at the T-pose).
+    pub fn hinges(&self) -> Vec<(usize, [f64; 3])> {
+        (0..self.nodes.len())
+            .filter_map(|i| match self.joint(i)?.kind {
+                JointKind::Hinge { axis } => Some((i, axis)),
+                JointKind::Ball => None,
+            })
+            .collect()
+    }
+
+    /// [`NO_JOINTS_NOTE`] when the body has no joints description, else `None`.
+    pub fn joints_note(&self) -> Option<&'static str> {
+        (!self.has_joints()).then_some(NO_JOINTS_NOTE)
     }
 
     /// Validates a list of nodes into a body, ordering them parents first.
@@ -204,7 +329,7 @@ impl Body {
             n.direction.iter_mut().for_each(|v| *v /= norm);
         }
         let parents = ordered.iter().map(|n| n.parent.as_ref().map(|p| placed[p])).collect();
-        Ok(Body { name, description, nodes: ordered, index: placed, parents })
+        Ok(Body { name, description, nodes: ordered, index: placed, parents, joints: None })
     }
 
     /// The nodes, parents before children.
@@ -257,7 +382,12 @@ impl Body {
 
     /// The body as a JSON document in the file layout (for session metadata).
     pub fn to_json(&self) -> serde_json::Value {
-        serde_json::json!({ "name": self.name, "description": self.description, "nodes": self.nodes })
+        let mut v = serde_json::json!({ "name": self.name, "description": self.description, "nodes": self.nodes });
+        if let Some(joints) = &self.joints {
+            let specs: Vec<JointSpec> = joints.iter().flatten().map(Joint::to_spec).collect();
+            v["joints"] = serde_json::json!(specs);
+        }
+        v
     }
 }
 
@@ -335,6 +465,71 @@ mod tests {
     fn unknown_fields_are_rejected() {
         let e = Body::from_json_str(r#"{"name":"x","nodes":[],"colour":1}"#, "x.json").unwrap_err().to_string();
         assert!(e.contains("x.json") && e.contains("colour"), "{e}");
+    }
+
+    #[test]
+    fn table1_joints_are_hinges_at_elbows_and_knees() {
+        let b = Body::table1();
+        assert!(b.has_joints() && b.joints_note().is_none());
+        let hinges: Vec<(String, [f64; 3])> = b.hinges().into_iter().map(|(i, a)| (b.nodes()[i].segment.clone(), a)).collect();
+        assert_eq!(
+            hinges,
+            vec![
+                ("right_forearm".to_string(), [0.0, 0.0, 1.0]),
+                ("left_forearm".to_string(), [0.0, 0.0, -1.0]),
+                ("right_shank".to_string(), [0.0, 1.0, 0.0]),
+                ("left_shank".to_string(), [0.0, 1.0, 0.0]),
+            ]
+        );
+        assert!(b.joint(0).is_none(), "the anchor has no joint");
+        for i in 1..b.nodes().len() {
+            assert!(b.joint(i).is_some(), "{}", b.nodes()[i].id);
+        }
+        // A hinge's positive rotation flexes: the forearms swing forward, the shanks back.
+        for (i, axis) in b.hinges() {
+            let n = &b.nodes()[i];
+            let r = nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis.into()), 0.5);
+            let moved = r * nalgebra::Vector3::from(n.direction);
+            let forward = if n.segment.ends_with("forearm") { 1.0 } else { -1.0 };
+            assert!(moved.x * forward > 0.4, "{}: {moved:?}", n.segment);
+        }
+        // The joints survive the session-metadata round trip.
+        let again = Body::from_json_str(&b.to_json().to_string(), "meta").unwrap();
+        assert_eq!(again.hinges(), b.hinges());
+    }
+
+    #[test]
+    fn bodies_without_joints_load_and_say_so() {
+        let b = Body::from_json_str(r#"{"name":"x","nodes":[{"id":"A0_0","parent":null,"segment":"s","offset":[0,0,0],"direction":[0,0,1],"length":1}]}"#, "x.json").unwrap();
+        assert!(!b.has_joints() && b.hinges().is_empty());
+        assert_eq!(b.joints_note(), Some("no joints: no heading correction possible"));
+        assert!(b.to_json().get("joints").is_none());
+    }
+
+    #[test]
+    fn joint_errors_name_the_joint() {
+        let nodes = r#""nodes":[{"id":"A0_0","parent":null,"segment":"s","offset":[0,0,0],"direction":[0,0,1],"length":1},
+            {"id":"A0_1","parent":"A0_0","segment":"t","offset":[0,0,1],"direction":[0,0,1],"length":1},
+            {"id":"A1_0","parent":"A0_1","segment":"u","offset":[0,0,1],"direction":[0,0,1],"length":1}]"#;
+        let load = |joints: &str| Body::from_json_str(&format!(r#"{{"name":"x",{nodes},"joints":[{joints}]}}"#), "dog.json");
+        assert!(load(r#"{"node":"A0_1","type":"ball"},{"node":"A1_0","type":"hinge","axis":[0,2,0]}"#).unwrap().hinges() == vec![(2, [0.0, 1.0, 0.0])]);
+        let err = |joints: &str| load(joints).unwrap_err().to_string();
+        let e = err(r#"{"node":"A0_1","type":"ball"}"#);
+        assert!(e.contains("dog.json") && e.contains("\"A1_0\"") && e.contains("missing"), "{e}");
+        let e = err(r#"{"node":"A0_1","type":"ball"},{"node":"A1_0","type":"hinge"}"#);
+        assert!(e.contains("\"A1_0\"") && e.contains("needs an \"axis\""), "{e}");
+        let e = err(r#"{"node":"A0_1","type":"ball","axis":[1,0,0]},{"node":"A1_0","type":"ball"}"#);
+        assert!(e.contains("\"A0_1\"") && e.contains("no axis"), "{e}");
+        let e = err(r#"{"node":"A0_1","type":"ball"},{"node":"A1_0","type":"hinge","axis":[0,0,0]}"#);
+        assert!(e.contains("\"A1_0\"") && e.contains("non-zero"), "{e}");
+        let e = err(r#"{"node":"A0_1","type":"saddle"},{"node":"A1_0","type":"ball"}"#);
+        assert!(e.contains("\"A0_1\"") && e.contains("saddle"), "{e}");
+        let e = err(r#"{"node":"A0_0","type":"ball"}"#);
+        assert!(e.contains("\"A0_0\"") && e.contains("anchor"), "{e}");
+        let e = err(r#"{"node":"B9_0","type":"ball"}"#);
+        assert!(e.contains("\"B9_0\"") && e.contains("no such node"), "{e}");
+        let e = err(r#"{"node":"A0_1","type":"ball"},{"node":"A0_1","type":"ball"},{"node":"A1_0","type":"ball"}"#);
+        assert!(e.contains("\"A0_1\"") && e.contains("twice"), "{e}");
     }
 
     #[test]
