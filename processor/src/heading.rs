@@ -903,6 +903,29 @@ mod tests {
         assert!("2d".parse::<HingeConstraint>().is_err());
     }
 
+    #[test]
+    fn batch_inputs_are_checked() {
+        let axes = HingeAxes { parent: [0.0, 1.0, 0.0], child: [0.0, 1.0, 0.0] };
+        let n = 1000;
+        let mut t: Vec<f64> = (0..n).map(|i| i as f64 / 100.0).collect();
+        let g = vec![[0.0; 3]; n];
+        let q = vec![[1.0, 0.0, 0.0, 0.0]; n];
+        let run = |t: &[f64], q_child: &[[f64; 4]]| {
+            correct_hinge(&HeadingSettings::default(), axes, HingeInputs { t, gyr_parent: &g[..t.len()], gyr_child: &g[..t.len()], q_parent: &q[..t.len()], q_child })
+        };
+        let ok = run(&t, &q).unwrap();
+        assert_eq!(ok.delta_filt.len(), n);
+        assert!(ok.delta_filt.iter().chain(&ok.delta).chain(&ok.rating).all(|v| v.is_finite()));
+        assert_eq!(ok.state[0], HeadingState::Waiting);
+        assert!(matches!(run(&t[..500], &q[..500]), Err(HeadingError::TooShort { needed: 801, .. })));
+        assert!(matches!(run(&t, &q[..999]), Err(HeadingError::LengthMismatch { .. })));
+        let mut bad = q.clone();
+        bad[700] = [f64::NAN, 0.0, 0.0, 0.0];
+        assert!(matches!(run(&t, &bad), Err(HeadingError::BadQuaternion { index: 700, segment: Segment::Child, .. })));
+        t[400] += 0.005;
+        assert!(matches!(run(&t, &q), Err(HeadingError::NonUniformTime { index: 400, .. })));
+    }
+
     /// A body that never moves, and one whose joint axis stays vertical, keep a finite δ that does
     /// not jump and say why.
     #[test]
