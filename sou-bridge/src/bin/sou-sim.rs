@@ -63,6 +63,16 @@ struct Cli {
     /// Body model file (default: the thesis's 12-node body).
     #[arg(long)]
     body: Option<PathBuf>,
+    /// v3: a magnet worn on a segment: a field fixed in sensor NODE's frame (µT, the MPU's axes) from
+    /// T0 to T1 s after the start, ramping in over its first second and out over its last.
+    /// Repeatable. E.g. `--magnet N1_1:10:60:20,-15,10` (a watch on the right forearm).
+    #[arg(long, value_name = "NODE:T0:T1:BX,BY,BZ")]
+    magnet: Vec<sim::magnet::Magnet>,
+    /// v3: a magnetic dipole fixed in the room at X,Y,Z metres (the body's frame at the start: x
+    /// forward, y left, z up, the pelvis joint at the origin), moment MX,MY,MZ A·m², for the whole
+    /// run or from T0 to T1 s. Every sensor feels it by its distance. Repeatable.
+    #[arg(long, value_name = "X,Y,Z:MX,MY,MZ[:T0:T1]")]
+    dipole: Vec<sim::magnet::Dipole>,
     /// Write every valid line sent, with its send time in Unix µs, to FILE; for v3, one line per
     /// frame sent: `<unix_us> v3 <SOU> <seq> <t_us> <w,x,y,z> <w,x,y,z>` with the true time of the
     /// frame's reads and each sensor's true orientation (sensor → NWU; `-` if absent).
@@ -95,8 +105,18 @@ fn real_main() -> anyhow::Result<()> {
     c.duration = cli.duration.map(|d| secs("duration", d)).transpose()?;
     c.seed = cli.seed;
     c.truth = cli.truth.clone();
+    if (!cli.magnet.is_empty() || !cli.dipole.is_empty()) && c.format != SimFormat::V3 {
+        anyhow::bail!("--magnet/--dipole disturb the raw magnetometer, which only raw-mode units send: add --format v3");
+    }
+    c.magnets = cli.magnet.clone();
+    c.dipoles = cli.dipole.clone();
     if let Some(b) = &cli.body {
         c.body = mocap_body::Body::load(b)?;
+    }
+    for m in &c.magnets {
+        if c.body.index_of(&m.node).is_none() {
+            anyhow::bail!("--magnet {}: the body has no node {:?} (its nodes: {:?})", m.node, m.node, c.body.nodes().iter().map(|n| n.id.as_str()).collect::<Vec<_>>());
+        }
     }
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook_consts::SIGINT, signal_hook_consts::SIGTERM] {

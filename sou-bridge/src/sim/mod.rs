@@ -6,6 +6,7 @@
 //!
 //! Writes never block: with nobody reading, a real serial adapter just loses bytes, and so do we.
 
+pub mod magnet;
 pub mod motion;
 pub mod v3;
 
@@ -119,6 +120,10 @@ pub struct SimConfig {
     /// v3: the largest error of a unit's oscillator, percent. Each unit runs off by a random amount
     /// between a quarter of this and all of it, either way (0: exact clocks).
     pub clock_error_pct: f64,
+    /// v3: fields fixed in a sensor's frame ([`magnet::Magnet`]).
+    pub magnets: Vec<magnet::Magnet>,
+    /// v3: dipoles fixed in the world ([`magnet::Dipole`]).
+    pub dipoles: Vec<magnet::Dipole>,
 }
 
 impl SimConfig {
@@ -140,6 +145,8 @@ impl SimConfig {
             body: Body::table1(),
             sensor: SensorModel::Madgwick,
             clock_error_pct: 2.0,
+            magnets: Vec::new(),
+            dipoles: Vec::new(),
         }
     }
 }
@@ -589,7 +596,8 @@ fn unit_v3(
         1.0
     };
     rep.clock_ratio = Some(ratio);
-    let mut u = v3::V3Unit::new(&sou, nodes, config.rate, ratio, config.seed ^ ((index as u64) << 8));
+    let mut u = v3::V3Unit::new(&sou, nodes, config.rate, ratio, config.seed ^ ((index as u64) << 8))
+        .with_disturbances(&config.magnets, &config.dipoles);
     let mut next_garbage = start + Duration::from_secs_f64(g.rng.gen_range(5.0..12.0));
     let mut next_torn = start + Duration::from_secs_f64(g.rng.gen_range(2.0..6.0));
     let mut next_unplug = start + config.unplug_every.mul_f64(1.0 + index as f64);

@@ -21,6 +21,7 @@ use mocap_fusion::Quat;
 use mocap_wire::frame::{flags, ranges};
 use mocap_wire::{RawImu, V3Frame};
 
+use super::magnet::{self, Dipole, Magnet};
 use super::motion::Motion;
 
 /// The AK8963's sample period in continuous mode 2 (100 Hz), in the unit's µs.
@@ -79,6 +80,10 @@ pub struct V3Unit {
     t0: f64,
     unit0: u32,
     seq: u32,
+    /// Fields fixed in a sensor's frame, per sensor.
+    magnets: [Vec<Magnet>; 2],
+    /// Dipoles fixed in the world (felt by every sensor).
+    dipoles: Vec<Dipole>,
 }
 
 impl V3Unit {
@@ -103,7 +108,34 @@ impl V3Unit {
             t0: 0.0,
             unit0: 0,
             seq: 0,
+            magnets: [Vec::new(), Vec::new()],
+            dipoles: Vec::new(),
         }
+    }
+
+    /// Disturbs this unit's magnetometers: the `magnets` whose node is one of its sensors', and
+    /// every dipole (see [`magnet`]).
+    pub fn with_disturbances(mut self, magnets: &[Magnet], dipoles: &[Dipole]) -> Self {
+        for (k, m) in self.magnets.iter_mut().enumerate() {
+            let node = mocap_body::node_id(&self.sou, k);
+            *m = magnets.iter().filter(|x| x.node == node).cloned().collect();
+        }
+        self.dipoles = dipoles.to_vec();
+        self
+    }
+
+    /// The disturbing field (µT, in the sensor's axes) sensor `k` at orientation `q` (sensor → NWU)
+    /// and position `p` (NWU, m) feels at `t`.
+    fn disturbance(&self, k: usize, q: &Rot, p: Option<nalgebra::Vector3<f64>>, t: f64) -> [f64; 3] {
+        let mut b = nalgebra::Vector3::zeros();
+        for m in &self.magnets[k] {
+            b += nalgebra::Vector3::from(m.field_ut) * magnet::weight(m.t0, m.t1, t);
+        }
+        if let Some(p) = p {
+            let world: nalgebra::Vector3<f64> = self.dipoles.iter().map(|d| d.field_at(p, t)).sum();
+            b += q.inverse() * world;
+        }
+        [b.x, b.y, b.z]
     }
 
     pub fn clock_ratio(&self) -> f64 {
@@ -131,16 +163,24 @@ impl V3Unit {
         // A new AK8963 sample since the previous frame's reads (the first frame has one).
         let mag_fresh = self.k == 0 || since_us / MAG_PERIOD_US != (since_us - self.period_us) / MAG_PERIOD_US;
         let world = motion.world(t);
+        let positions = (!self.dipoles.is_empty()).then(|| magnet::sensor_positions(motion.body(), &world));
         let mut fl = 0u8;
         let mut sensors = [None, None];
         let mut truth = [None, None];
+        let disturbances: [[f64; 3]; 2] = [0, 1].map(|k| match &self.sensors[k] {
+            Some(s) => self.disturbance(k, &(world[s.node] * s.mount), positions.as_ref().map(|p| p[s.node]), t),
+            None => [0.0; 3],
+        });
         for (k, slot) in self.sensors.iter_mut().enumerate() {
             let Some(s) = slot else { continue };
             let q = world[s.node] * s.mount;
             let now = to_fq(&q);
             let dt = self.period_us as f64 * 1e-6 / self.clock_ratio;
             let (t_prev, q_prev) = s.last.unwrap_or_else(|| (t - dt, to_fq(&(motion.world(t - dt)[s.node] * s.mount))));
-            let raw = s.synth.sample(q_prev, now, t - t_prev);
+            let mut raw = s.synth.sample(q_prev, now, t - t_prev);
+            for (m, d) in raw.mag.iter_mut().zip(disturbances[k]) {
+                *m += d;
+            }
             s.last = Some((t, now));
             let c = to_counts(raw.gyr, raw.acc, raw.mag, ranges::FULL);
             if mag_fresh {
@@ -217,6 +257,46 @@ mod tests {
         assert_eq!((sat.gyr[0], sat.gyr[1], sat.acc[0], sat.acc[1]), (i16::MAX, i16::MIN, i16::MAX, i16::MIN));
         assert_eq!(sat.saturated(), (true, true));
         assert_eq!(sat.acc[2], 0, "NaN becomes 0, never a panic");
+    }
+
+    #[test]
+    fn a_worn_magnet_adds_its_field_in_the_sensors_frame_and_ramps() {
+        use crate::sim::magnet::{Dipole, Magnet};
+        let body = mocap_body::Body::table1();
+        let motion = Motion::new(body.clone());
+        let nodes = [Some((body.index_of("N1_0").unwrap(), Rot::identity())), Some((body.index_of("N1_1").unwrap(), Rot::identity()))];
+        let mut clean = V3Unit::new("N1", nodes, 100.0, 1.0, 7);
+        let magnet: Magnet = "N1_1:1:3:30,-15,6".parse().unwrap();
+        let mut worn = V3Unit::new("N1", nodes, 100.0, 1.0, 7).with_disturbances(&[magnet], &[]);
+        clean.boot(0.0, 0);
+        worn.boot(0.0, 0);
+        let per_count = ranges::MAG_UT_PER_COUNT;
+        for _ in 0..400 {
+            let (a, b) = (clean.next_frame(&motion), worn.next_frame(&motion));
+            let w = crate::sim::magnet::weight(1.0, 3.0, a.t);
+            let (ma, mb) = (a.frame.sensors[1].unwrap().mag, b.frame.sensors[1].unwrap().mag);
+            for (i, want) in [30.0, -15.0, 6.0].iter().enumerate() {
+                let got = (mb[i] - ma[i]) as f64 * per_count;
+                // The last fresh sample is up to one magnetometer period old; rounding adds ±1 count.
+                let w_prev = crate::sim::magnet::weight(1.0, 3.0, a.t - 0.011);
+                let (lo, hi) = (w.min(w_prev) * want, w.max(w_prev) * want);
+                assert!(got >= lo.min(hi) - 2.0 * per_count && got <= lo.max(hi) + 2.0 * per_count, "t {:.3}: axis {i} {got} not in [{lo}, {hi}]", a.t);
+            }
+            // The other sensor wears nothing.
+            assert_eq!(a.frame.sensors[0].unwrap().mag, b.frame.sensors[0].unwrap().mag);
+        }
+        // A world dipole: felt by both sensors, more by the nearer.
+        let near_forearm: Dipole = "0,-0.65,0.47:0,0,2".parse().unwrap();
+        let mut clean = V3Unit::new("N1", nodes, 100.0, 1.0, 7);
+        let mut room = V3Unit::new("N1", nodes, 100.0, 1.0, 7).with_disturbances(&[], &[near_forearm]);
+        clean.boot(0.0, 0);
+        room.boot(0.0, 0);
+        let (a, b) = (clean.next_frame(&motion), room.next_frame(&motion));
+        let diff = |k: usize| {
+            let (x, y) = (a.frame.sensors[k].unwrap().mag, b.frame.sensors[k].unwrap().mag);
+            (0..3).map(|i| ((y[i] - x[i]) as f64 * per_count).powi(2)).sum::<f64>().sqrt()
+        };
+        assert!(diff(1) > 10.0 * diff(0).max(0.3), "forearm {} µT, upper arm {} µT", diff(1), diff(0));
     }
 
     #[test]
