@@ -572,20 +572,9 @@ async fn wrong_tokens_are_throttled_per_address_and_the_right_one_then_waits_too
 
 /// `http_get` from a chosen loopback source address (each 127.x address counts as another host).
 async fn http_get_from(src: &str, addr: SocketAddr, path: &str, headers: &[(&str, &str)]) -> (u16, String) {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let sock = tokio::net::TcpSocket::new_v4().unwrap();
     sock.bind(format!("{src}:0").parse().unwrap()).unwrap();
-    let mut c = sock.connect(addr).await.unwrap();
-    let mut req = format!("GET {path} HTTP/1.1\r\nConnection: close\r\nHost: {addr}\r\n");
-    for (k, v) in headers {
-        req += &format!("{k}: {v}\r\n");
-    }
-    req += "\r\n";
-    c.write_all(req.as_bytes()).await.unwrap();
-    let mut out = Vec::new();
-    let _ = c.read_to_end(&mut out).await;
-    let text = String::from_utf8_lossy(&out).to_string();
-    (text.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0), text)
+    get_over(sock.connect(addr).await.unwrap(), &addr.to_string(), path, headers).await
 }
 
 /// A hostile node: a queryable on `key` answering every query with `body`; counts the queries.
