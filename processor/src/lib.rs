@@ -34,6 +34,7 @@ pub mod plot;
 pub mod raw_session;
 pub mod raw_synth;
 pub mod session_fuse;
+pub mod session_heading;
 pub mod session_magcal;
 pub mod smooth;
 pub mod stream;

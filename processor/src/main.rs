@@ -122,6 +122,21 @@ enum Cmd {
         /// Session only: the bridge's calibration file (JSON) to apply to the raw counts.
         #[arg(long)]
         calibration: Option<PathBuf>,
+        /// Session only: where the heading comes from. mag: each sensor's own 9D fusion;
+        /// constraints: 9D, but each hinge joint's child (elbows, knees) follows its parent's
+        /// heading through the joint, its magnetometer unused; constraints-only: no magnetometer
+        /// anywhere (6D fusion, every sensor's heading aligned to the anchor's in the T-pose, hinge
+        /// children corrected through their parents). The constraint modes need --tpose.
+        #[arg(long, value_enum, default_value = "mag")]
+        heading: HeadingArg,
+        /// Session only: T-pose interval START:END in seconds of the session (as `run --tpose`),
+        /// for the joint axes in the sensors' frames (--heading constraints*).
+        #[arg(long, value_parser = parse_interval)]
+        tpose: Option<(f64, f64)>,
+        /// Session only: body file (JSON) whose hinge joints are corrected; default: the built-in
+        /// human12.json.
+        #[arg(long)]
+        body: Option<PathBuf>,
     },
     /// Magnetometer calibration without MagMaster: fit an ellipsoid to raw samples of a figure-8
     /// motion. From a CSV (columns mag_x,mag_y,mag_z): the firmware's mag_cal.h. From a recorded
@@ -196,6 +211,24 @@ enum FilterArg {
     Madgwick,
     Vqf,
     VqfOffline,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum HeadingArg {
+    Mag,
+    Constraints,
+    ConstraintsOnly,
+}
+
+impl HeadingArg {
+    fn mode(self) -> mocap_process::session_heading::HeadingMode {
+        use mocap_process::session_heading::HeadingMode as H;
+        match self {
+            HeadingArg::Mag => H::Mag,
+            HeadingArg::Constraints => H::Constraints,
+            HeadingArg::ConstraintsOnly => H::ConstraintsOnly,
+        }
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -490,17 +523,22 @@ fn run(cli: Cli) -> Result<()> {
                 r
             })?;
         }
-        Cmd::Fuse { input, output: out, rate, filter, beta, xio, imu, calibration } => {
+        Cmd::Fuse { input, output: out, rate, filter, beta, xio, imu, calibration, heading, tpose, body: bp } => {
             let filter = filter.map(|f| match f {
                 FilterArg::Madgwick => Filter::Madgwick,
                 FilterArg::Vqf => Filter::Vqf,
                 FilterArg::VqfOffline => Filter::VqfOffline,
             });
             if input.is_dir() {
-                fuse_session(&input, &out, rate, filter.unwrap_or(Filter::VqfOffline), beta, xio, imu, calibration)?;
+                let h = HeadingOpts { mode: heading.mode(), tpose, body: bp.as_ref().map(|p| body(&Some(p.clone()))).transpose()? };
+                fuse_session(&input, &out, rate, filter.unwrap_or(Filter::VqfOffline), beta, xio, imu, calibration, h)?;
                 return Ok(());
             }
             anyhow::ensure!(calibration.is_none(), "--calibration applies to a session directory, not to a CSV log");
+            anyhow::ensure!(
+                heading == HeadingArg::Mag && tpose.is_none() && bp.is_none(),
+                "--heading, --tpose and --body apply to a session directory, not to a CSV log"
+            );
             let rate = rate.ok_or_else(|| anyhow::anyhow!("--rate HZ is required for a CSV log"))?;
             let filter = filter.unwrap_or(Filter::Madgwick);
             let r = fuse_csv(&input, &FuseCsvOptions { filter, rate_hz: rate, beta, xio, imu })?;
@@ -543,6 +581,13 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
+/// `fuse`'s heading options for a session.
+struct HeadingOpts {
+    mode: mocap_process::session_heading::HeadingMode,
+    tpose: Option<(f64, f64)>,
+    body: Option<Body>,
+}
+
 #[allow(clippy::too_many_arguments)]
 fn fuse_session(
     input: &std::path::Path,
@@ -553,6 +598,7 @@ fn fuse_session(
     xio: bool,
     imu: bool,
     calibration: Option<PathBuf>,
+    h: HeadingOpts,
 ) -> Result<()> {
     anyhow::ensure!(rate.is_none(), "--rate applies to a CSV log: a session's Δt comes from each unit's clock");
     if filter != Filter::Madgwick {
@@ -570,7 +616,7 @@ fn fuse_session(
         }
         None => None,
     };
-    let opts = mocap_process::session_fuse::SessionFuseOptions { filter, beta, xio, imu, calibration };
+    let opts = mocap_process::session_fuse::SessionFuseOptions { filter, beta, xio, imu, calibration, heading: h.mode, tpose: h.tpose, body: h.body };
     let r = mocap_process::session_fuse::fuse_session(input, out, &opts)?;
     for l in r.summary() {
         eprintln!("mocap-process: {l}");

@@ -63,6 +63,7 @@ use mocap_wire::{encode, keys, Orientation, SouSample, WIRE_VERSION};
 use serde_json::json;
 
 use crate::fuse::Filter;
+use crate::session_heading::{HeadingMode, HeadingPlan, UnitFiles};
 use crate::raw_session::{
     clock_segments, io_err, new_segment, scan, ClockSegment, Frame, Message, ScanReport, SessionError, Spool, SpoolFile, MCAP_FILE,
 };
@@ -79,6 +80,12 @@ pub struct SessionFuseOptions {
     pub imu: bool,
     /// The calibration file (its path, for the record, and its contents).
     pub calibration: Option<(PathBuf, Calibration)>,
+    /// Where the heading comes from ([`crate::session_heading`]); `Mag`: each sensor's own fusion.
+    pub heading: HeadingMode,
+    /// The T-pose window (s of the session, as `run --tpose`): the joint axes in the sensors' frames.
+    pub tpose: Option<(f64, f64)>,
+    /// The body whose hinges are corrected (default: the built-in human12).
+    pub body: Option<mocap_body::Body>,
 }
 
 /// Nominal periods the bridge starts each sensor's filter with (s): sou-bridge/src/raw.rs.
@@ -311,19 +318,19 @@ impl OfflineRows for SensorRows<'_> {
 }
 
 /// Writes one sensor's orientation per frame of its SOU (NaN where it has none), 32 bytes a frame.
-struct QuatWriter {
+pub(crate) struct QuatWriter {
     out: BufWriter<File>,
     path: PathBuf,
     written: u64,
 }
 
 impl QuatWriter {
-    fn create(path: PathBuf) -> Result<QuatWriter, SessionError> {
+    pub(crate) fn create(path: PathBuf) -> Result<QuatWriter, SessionError> {
         let f = File::create(&path).map_err(io_err(&path))?;
         Ok(QuatWriter { out: BufWriter::with_capacity(256 << 10, f), path, written: 0 })
     }
     /// The orientation of frame `frame` (frames before it that got none are filled with NaN).
-    fn put(&mut self, frame: u64, q: Option<[f64; 4]>) -> Result<(), SessionError> {
+    pub(crate) fn put(&mut self, frame: u64, q: Option<[f64; 4]>) -> Result<(), SessionError> {
         self.fill(frame)?;
         self.write(q)
     }
@@ -343,7 +350,7 @@ impl QuatWriter {
         self.written += 1;
         Ok(())
     }
-    fn finish(mut self, frames: u64) -> Result<PathBuf, SessionError> {
+    pub(crate) fn finish(mut self, frames: u64) -> Result<PathBuf, SessionError> {
         self.fill(frames)?;
         self.out.flush().map_err(io_err(&self.path))?;
         Ok(self.path)
@@ -530,6 +537,12 @@ pub struct SessionFuseReport {
     pub copied: Vec<(String, String, u64)>,
     /// Files written in the output directory.
     pub files: Vec<String>,
+    /// How the heading was made (`--heading` other than `mag`): session.json's `fused.heading`.
+    #[serde(skip)]
+    pub heading: Option<serde_json::Value>,
+    /// Warnings of the heading correction (no hinge could be corrected, and why).
+    #[serde(skip)]
+    pub warnings: Vec<String>,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -564,6 +577,25 @@ impl SessionFuseReport {
         for (rig, sou, n) in &self.copied {
             v.push(format!("{rig}/{sou}: no raw channel, {n} samples copied as recorded"));
         }
+        if let Some(h) = &self.heading {
+            for j in h["joints"].as_array().into_iter().flatten() {
+                if j["corrected"] == true {
+                    v.push(format!(
+                        "heading {}: {}/{} follows {} through the hinge (axis in the sensors' frames {} / {}; {} estimates, final δ {}°, mean rating {})",
+                        h["mode"].as_str().unwrap_or(""),
+                        j["rig"].as_str().unwrap_or(""),
+                        j["node"].as_str().unwrap_or(""),
+                        j["parent"].as_str().unwrap_or(""),
+                        j["axis_parent_sensor"],
+                        j["axis_child_sensor"],
+                        j["estimates"],
+                        j["final_delta_deg"],
+                        j["mean_rating"]
+                    ));
+                }
+            }
+        }
+        v.extend(self.warnings.iter().cloned());
         if !self.scan.undecodable.is_empty() {
             v.push(format!("undecodable payloads (not used): {:?}", self.scan.undecodable));
         }
@@ -626,6 +658,25 @@ impl Drop for Undo {
 /// Fuses `input` (a recorder session directory) into the new directory `out` (which must not
 /// exist or be empty). On an error nothing is left in `out`.
 pub fn fuse_session(input: &Path, out: &Path, o: &SessionFuseOptions) -> Result<SessionFuseReport, SessionError> {
+    let tpose = match (o.heading, o.tpose) {
+        (HeadingMode::Mag, _) => None,
+        (m, None) => {
+            return Err(SessionError::Bad(format!(
+                "--heading {}: the joint axes in the sensors' frames come from a T-pose: pass --tpose START:END (seconds of the session, as `run --tpose`)",
+                m.name()
+            )))
+        }
+        (_, Some((a, b))) if !(a.is_finite() && b.is_finite() && 0.0 <= a && a <= b) => {
+            return Err(SessionError::Bad(format!("--tpose {a}:{b}: need 0 ≤ START ≤ END, finite (seconds)")));
+        }
+        (HeadingMode::Constraints, Some(_)) if o.imu => {
+            return Err(SessionError::Bad(
+                "--imu with --heading constraints: without a magnetometer the parents have no heading to follow; use --heading constraints-only".into(),
+            ));
+        }
+        (_, Some(w)) => Some(w),
+    };
+    let body = o.body.clone().unwrap_or_else(mocap_body::Body::table1);
     let log = input.join(MCAP_FILE);
     if !log.is_file() {
         return Err(SessionError::Bad(format!(
@@ -693,33 +744,69 @@ pub fn fuse_session(input: &Path, out: &Path, o: &SessionFuseOptions) -> Result<
         )));
     }
 
-    // 2. Per SOU, per sensor: rows, filter, one orientation per frame to a file.
+    // 2. Per SOU, per sensor: rows, filter, one orientation per frame to a file (and, for the
+    //    heading correction, the 6D orientation and the gyro of the hinges' sensors).
     let beta = o.beta.unwrap_or(crate::fuse::DEFAULT_BETA);
+    let six_only = o.heading == HeadingMode::ConstraintsOnly;
+    let raw_ids: Vec<(String, String)> = spools.keys().cloned().collect();
+    let mut hinge_sensors: BTreeSet<(String, String, usize)> = BTreeSet::new();
+    if o.heading != HeadingMode::Mag {
+        for (rig, p, c) in crate::session_heading::hinge_pairs(&body, &raw_ids) {
+            for i in [p, c] {
+                if let Some((sou, k)) = mocap_body::split_node_id(&body.nodes()[i].id) {
+                    hinge_sensors.insert((rig.clone(), sou.to_string(), k));
+                }
+            }
+        }
+    }
+    let run_filter = |rows: &SensorRows, first_dt: Option<f64>, c: &mut SensorCounts, w: &mut QuatWriter| -> Result<(), SessionError> {
+        match o.filter {
+            Filter::Vqf => run_vqf(rows, first_dt, c, w),
+            Filter::VqfOffline => run_vqf_offline(rows, c, w),
+            Filter::Madgwick if o.xio => run_madgwick::<f32>(rows, beta, Mode::Xio, c, w),
+            Filter::Madgwick => run_madgwick::<f64>(rows, beta, Mode::Paper, c, w),
+        }
+    };
     let mut units = Vec::new();
-    let mut streams: Vec<(String, String, SpoolFile, [PathBuf; 2])> = Vec::new();
+    let mut unit_files: Vec<UnitFiles> = Vec::new();
     for ((rig, sou), spool) in spools {
         let file = spool.finish()?;
         let segments = clock_segments(&file)?;
         let mut sensors = Vec::new();
         let mut outs = Vec::new();
+        let mut six: [Option<PathBuf>; 2] = [None, None];
+        let mut gyr: [Option<PathBuf>; 2] = [None, None];
         for k in 0..2 {
             let node = mocap_body::node_id(&sou, k);
             let cal = o.calibration.as_ref().and_then(|(_, c)| c.sensors.get(&node));
-            let (rows, mut c, first_dt) = SensorRows::build(&file, &segments, k, &node, cal, o.imu)?;
+            let (mut rows, mut c, first_dt) = SensorRows::build(&file, &segments, k, &node, cal, o.imu || six_only)?;
             let mut w = QuatWriter::create(file.path.with_extension(format!("q{k}")))?;
-            match o.filter {
-                Filter::Vqf => run_vqf(&rows, first_dt, &mut c, &mut w)?,
-                Filter::VqfOffline => run_vqf_offline(&rows, &mut c, &mut w)?,
-                Filter::Madgwick if o.xio => run_madgwick::<f32>(&rows, beta, Mode::Xio, &mut c, &mut w)?,
-                Filter::Madgwick => run_madgwick::<f64>(&rows, beta, Mode::Paper, &mut c, &mut w)?,
+            run_filter(&rows, first_dt, &mut c, &mut w)?;
+            let out_path = w.finish(file.frames)?;
+            if hinge_sensors.contains(&(rig.clone(), sou.clone(), k)) {
+                if six_only {
+                    six[k] = Some(out_path.clone());
+                } else {
+                    // The same filter without the magnetometer; its counts are not reported.
+                    rows.imu_only = true;
+                    let mut w6 = QuatWriter::create(file.path.with_extension(format!("s{k}")))?;
+                    run_filter(&rows, first_dt, &mut SensorCounts::default(), &mut w6)?;
+                    six[k] = Some(w6.finish(file.frames)?);
+                }
+                let mut wg = QuatWriter::create(file.path.with_extension(format!("g{k}")))?;
+                for i in 0..rows.len() {
+                    let g = rows.si(i).gyr;
+                    wg.put(rows.frame[i] as u64, Some([g[0], g[1], g[2], 0.0]))?;
+                }
+                gyr[k] = Some(wg.finish(file.frames)?);
             }
             drop(rows);
-            outs.push(w.finish(file.frames)?);
+            outs.push(out_path);
             sensors.push(c);
         }
         units.push(UnitReport { rig: rig.clone(), sou: sou.clone(), frames: file.frames, repeats: file.repeats, clock_segments: segments, sensors });
         let [a, b]: [PathBuf; 2] = outs.try_into().expect("two sensors");
-        streams.push((rig, sou, file, [a, b]));
+        unit_files.push(UnitFiles { rig, sou, spool: file, out: [a, b], six, gyr });
     }
     let mut copied = Vec::new();
     let mut copy_streams = Vec::new();
@@ -731,9 +818,27 @@ pub fn fuse_session(input: &Path, out: &Path, o: &SessionFuseOptions) -> Result<
         copy_streams.push((rig, sou, c));
     }
 
-    // 3. Merge every stream in time order into the CSV file(s) and the binary log.
+    // 3. The heading correction: which orientation files the merge takes, turned how.
+    let plan = match tpose {
+        Some(w) => {
+            let copied_first_us = copy_streams.iter().filter_map(|(_, _, c)| c.index.iter().map(|k| k.2).min()).min();
+            crate::session_heading::plan(o.heading, &body, w, &unit_files, copied_first_us, &tmp.0)?
+        }
+        None => HeadingPlan::default(),
+    };
+
+    // 4. Merge every stream in time order into the CSV file(s) and the binary log.
+    let streams = unit_files
+        .into_iter()
+        .map(|u| {
+            let paths: [PathBuf; 2] = std::array::from_fn(|k| plan.replace.get(&(u.rig.clone(), u.sou.clone(), k)).cloned().unwrap_or_else(|| u.out[k].clone()));
+            let turn: [Option<mocap_body::Rot>; 2] = std::array::from_fn(|k| plan.turn.get(&(u.rig.clone(), u.sou.clone(), k)).copied());
+            (u.rig, u.sou, u.spool, paths, turn)
+        })
+        .collect();
     let files = merge(out, streams, copy_streams)?;
-    let report = SessionFuseReport { filter: o.filter.name(), scan: scan_report, units, copied, files };
+    let heading = (o.heading != HeadingMode::Mag).then(|| plan.record.clone());
+    let report = SessionFuseReport { filter: o.filter.name(), scan: scan_report, units, copied, files, heading, warnings: plan.warnings };
     write_meta(input, out, o, &report)?;
     let mut report = report;
     report.files.push("session.json".into());
@@ -742,8 +847,16 @@ pub fn fuse_session(input: &Path, out: &Path, o: &SessionFuseOptions) -> Result<
 }
 
 /// One stream of the merge: a raw SOU's frames with its two orientation files, or copied samples.
+#[allow(clippy::large_enum_variant, reason = "one per SOU")]
 enum Source {
-    Raw { rig: String, sou: String, frames: crate::raw_session::FrameReader, q: [BufReader<File>; 2], paths: [PathBuf; 2] },
+    Raw {
+        rig: String,
+        sou: String,
+        frames: crate::raw_session::FrameReader,
+        q: [BufReader<File>; 2],
+        paths: [PathBuf; 2],
+        turn: [Option<mocap_body::Rot>; 2],
+    },
     Copy { rig: String, file: File, path: PathBuf, index: std::vec::IntoIter<(u64, u64, u64, u64, u32)> },
 }
 
@@ -756,13 +869,16 @@ impl Source {
 
     fn next_sample(&mut self) -> Result<Option<SouSample>, SessionError> {
         match self {
-            Source::Raw { sou, frames, q, paths, .. } => {
+            Source::Raw { sou, frames, q, paths, turn, .. } => {
                 let Some(f) = frames.next_frame()? else { return Ok(None) };
                 let mut nodes = [None, None];
                 for k in 0..2 {
                     let mut b = [0u8; 32];
                     q[k].read_exact(&mut b).map_err(io_err(&paths[k]))?;
-                    let v: [f64; 4] = std::array::from_fn(|j| f64::from_le_bytes(b[8 * j..8 * j + 8].try_into().expect("8 bytes")));
+                    let mut v: [f64; 4] = std::array::from_fn(|j| f64::from_le_bytes(b[8 * j..8 * j + 8].try_into().expect("8 bytes")));
+                    if let (Some(t), Some(r)) = (turn[k], mocap_body::rotation::from_wxyz(v)) {
+                        v = mocap_body::rotation::to_wxyz(&(t * r));
+                    }
                     if v[0].is_finite() {
                         nodes[k] = Some(Orientation::Quat { w: v[0], x: v[1], y: v[2], z: v[3] });
                     }
@@ -784,12 +900,14 @@ const SCHEMA_DOC: &[u8] = b"postcard, format 1; field by field in docs/wire.md";
 
 type CopyStream = (String, String, CopySpool);
 
-fn merge(out: &Path, raw: Vec<(String, String, SpoolFile, [PathBuf; 2])>, copies: Vec<CopyStream>) -> Result<Vec<String>, SessionError> {
+type RawStream = (String, String, SpoolFile, [PathBuf; 2], [Option<mocap_body::Rot>; 2]);
+
+fn merge(out: &Path, raw: Vec<RawStream>, copies: Vec<CopyStream>) -> Result<Vec<String>, SessionError> {
     let mut sources: Vec<Source> = Vec::new();
-    for (rig, sou, file, paths) in raw {
+    for (rig, sou, file, paths, turn) in raw {
         let open = |p: &PathBuf| File::open(p).map(|f| BufReader::with_capacity(64 << 10, f)).map_err(io_err(p));
         let q = [open(&paths[0])?, open(&paths[1])?];
-        sources.push(Source::Raw { rig, sou, frames: file.read()?, q, paths });
+        sources.push(Source::Raw { rig, sou, frames: file.read()?, q, paths, turn });
     }
     for (rig, _sou, c) in copies {
         let file = File::open(&c.path).map_err(io_err(&c.path))?;
@@ -897,11 +1015,24 @@ fn write_meta(input: &Path, out: &Path, o: &SessionFuseOptions, r: &SessionFuseR
     m.insert("streams".into(), json!(streams));
     let filter = r.filter;
     let from = std::fs::canonicalize(input).unwrap_or_else(|_| input.to_path_buf());
-    let note = format!(
+    let mut note = format!(
         "re-fused from {} with --filter {filter}{}",
         from.display(),
         o.calibration.as_ref().map(|(p, _)| format!(" and --calibration {}", p.display())).unwrap_or_default()
     );
+    if let Some(h) = &r.heading {
+        let corrected: Vec<&str> =
+            h["joints"].as_array().into_iter().flatten().filter(|j| j["corrected"] == true).filter_map(|j| j["node"].as_str()).collect();
+        note += &format!(" --heading {}", o.heading.name());
+        if let Some((a, b)) = o.tpose {
+            note += &format!(" --tpose {a}:{b}");
+        }
+        note += &match (corrected.is_empty(), h["note"].as_str()) {
+            (false, _) => format!(": {} follow their parents through the hinge", corrected.join(", ")),
+            (true, Some(n)) => format!(": {n}"),
+            (true, None) => ": no hinge could be corrected".to_string(),
+        };
+    }
     match m.get_mut("notes").and_then(|n| n.as_array_mut()) {
         Some(n) => n.push(json!(note)),
         None => {
@@ -922,6 +1053,9 @@ fn write_meta(input: &Path, out: &Path, o: &SessionFuseOptions, r: &SessionFuseR
             "source_log": r.scan,
         }),
     );
+    if let Some(h) = &r.heading {
+        m.get_mut("fused").and_then(|f| f.as_object_mut()).expect("an object").insert("heading".into(), h.clone());
+    }
     let path = out.join("session.json");
     let text = serde_json::to_string_pretty(&meta).map_err(|e| SessionError::Bad(e.to_string()))? + "\n";
     std::fs::write(&path, text).map_err(io_err(&path))

@@ -302,6 +302,8 @@ struct JointErrors {
     rotation: Vec<f64>,
     magnitude: Vec<f64>,
     per_node: std::collections::BTreeMap<String, (f64, usize)>,
+    /// Every rotation error of each joint (for its p95).
+    per_node_values: std::collections::BTreeMap<String, Vec<f64>>,
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -336,7 +338,7 @@ fn joint_errors(out_csv: &Path, t0_ms: f64, start_us: u64, from_s: f64, to_s: f6
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     let col = |n: &str| header.iter().position(|h| *h == n).unwrap_or_else(|| panic!("no column {n} in {header:?}"));
     let (ct, cn, cp, cq) = (col("t_ms"), col("node"), col("parent"), col("qw"));
-    let mut e = JointErrors { rotation: Vec::new(), magnitude: Vec::new(), per_node: Default::default() };
+    let mut e = JointErrors { rotation: Vec::new(), magnitude: Vec::new(), per_node: Default::default(), per_node_values: Default::default() };
     for l in lines {
         let f: Vec<&str> = l.split(',').collect();
         if f[cp].is_empty() {
@@ -356,6 +358,7 @@ fn joint_errors(out_csv: &Path, t0_ms: f64, start_us: u64, from_s: f64, to_s: f6
         let n = e.per_node.entry(f[cn].to_string()).or_insert((0.0, 0));
         n.0 += r;
         n.1 += 1;
+        e.per_node_values.entry(f[cn].to_string()).or_default().push(r);
     }
     e
 }
@@ -436,4 +439,174 @@ async fn regression_issue12_joint_angles_from_v3_units_and_from_v1_madgwick_unit
     assert!(mean(&v3.rotation) < 1.0, "v3 units: joint rotation error {:.2}°", mean(&v3.rotation));
     assert!(mean(&v1.rotation) < 2.5, "v1 units: joint rotation error {:.2}°", mean(&v1.rotation));
     assert!(mean(&v3.rotation) < mean(&v1.rotation), "VQF on v3 units is not better than Madgwick on v1 units");
+}
+
+/// sou-sim (6 v3 units, `extra` arguments) → sou-bridge → mocap-record: the recorded session
+/// directory, the sim's report and `run`'s time 0 (ms) of the recorded session.
+async fn record_v3(tag: &str, seconds: u32, extra: &[&str], d: &Path, session: &zenoh::Session, loc: &str) -> (std::path::PathBuf, serde_json::Value) {
+    let rig = format!("acc{tag}");
+    let z = ["--connect", loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
+    let dir = d.join(format!("sim-{tag}"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let glob = format!("{}/ttySOU*@500000", dir.display());
+    let mut a = vec!["--rig", rig.as_str(), "--port", &glob, "--rescan", "0.2"];
+    a.extend_from_slice(&z);
+    let _bridge = Proc::start("sou-bridge", &a, d);
+    let out = d.join(format!("sessions-{tag}"));
+    let mut a = vec!["run", "--out", out.to_str().unwrap(), "--rig", &rig, "--recorder", "rec", "--name", "take"];
+    a.extend_from_slice(&z);
+    let _rec = Proc::start("mocap-record", &a, d);
+    let status = keys::recorder_status(&rig, "rec");
+    eventually(Duration::from_secs(30), || query_json(session, &status, None)).await.expect("recorder status");
+    let secs = seconds.to_string();
+    let mut args = vec!["--count", "6", "--format", "v3", "--dir", dir.to_str().unwrap(), "--duration", &secs, "--boot", "0.1"];
+    args.extend_from_slice(extra);
+    let mut sim = Proc::start("sou-sim", &args, d);
+    let (ok, report) = sim.wait_output(Duration::from_secs(seconds as u64 + 30));
+    assert!(ok, "sou-sim {tag}: {}", sim.stderr_text());
+    let report: serde_json::Value = serde_json::from_str(report.trim()).unwrap();
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    let replies = session.get(keys::recorder_control(&rig, "rec")).payload("stop").timeout(Duration::from_secs(60)).await.unwrap();
+    let reply = replies.recv_async().await.expect("a reply to stop");
+    let r: serde_json::Value = serde_json::from_slice(&reply.result().expect("stop succeeded").payload().to_bytes()).unwrap();
+    assert_eq!(r["ok"], true, "{r}");
+    (out.join("take"), report)
+}
+
+/// `mocap-process fuse SESSION -o OUT ARGS` (a new session directory).
+fn fuse_to(take: &Path, out: &Path, args: &[&str], d: &Path) {
+    let mut a = vec!["fuse", take.to_str().unwrap(), "-o", out.to_str().unwrap()];
+    a.extend_from_slice(args);
+    let mut p = Proc::start("mocap-process", &a, d);
+    let (ok, _) = p.wait_output(Duration::from_secs(300));
+    assert!(ok, "mocap-process fuse {args:?}: {}", p.stderr_text());
+    println!("fuse {args:?}:\n{}", p.stderr_text());
+}
+
+/// `mocap-process run --tpose 1:2.5 --rate 60` on a session; its joint errors from `from_s`.
+fn run_errors(take: &Path, name: &str, start_us: u64, from_s: f64, to_s: f64, d: &Path) -> JointErrors {
+    let processed = d.join(format!("{name}.csv"));
+    let mut p = Proc::start("mocap-process", &["run", take.to_str().unwrap(), "-o", processed.to_str().unwrap(), "--tpose", "1:2.5", "--rate", "60"], d);
+    let (ok, _) = p.wait_output(Duration::from_secs(300));
+    assert!(ok, "mocap-process run ({name}): {}", p.stderr_text());
+    let t0 = first_clean_ms(&take.join("raw.csv"));
+    joint_errors(&processed, t0, start_us, from_s, to_s)
+}
+
+fn node_mean(e: &JointErrors, node: &str) -> f64 {
+    e.per_node_values.get(node).map(|v| mean(v)).unwrap_or(f64::NAN)
+}
+
+fn node_p95(e: &JointErrors, node: &str) -> f64 {
+    e.per_node_values.get(node).map(|v| p95(v)).unwrap_or(f64::NAN)
+}
+
+/// Issue 23, accuracy (b) and (c): a 27 µT magnet on the right forearm's sensor (N1_1) and a 23 µT
+/// one on the right shin's (N3_1) from t = 10 s, through the whole chain: as recorded (the bridge's
+/// VQF 9D), `fuse --filter vqf --heading constraints`, and `--heading constraints-only`; and the
+/// same chain without magnets through `--heading mag` and `--heading constraints`. Joint errors
+/// against the simulator's truth from t = 12 s.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::neg_cmp_op_on_partial_ord, reason = "`!(x <= bound)` fails on NaN too, on purpose")]
+async fn regression_issue23_magnets_on_forearm_and_shin_hinge_heading_from_the_joints() {
+    let _one_at_a_time = crate::full_rate().await;
+    let tmp = tempfile::tempdir().unwrap();
+    // MOCAP_KEEP_TMP=1 keeps the sessions for a look (the path is printed).
+    let kept = std::env::var_os("MOCAP_KEEP_TMP").is_some().then(|| tmp.path().to_path_buf());
+    let d = tmp.path();
+    if let Some(k) = &kept {
+        println!("keeping {}", k.display());
+    }
+    let (session, loc) = loopback_session().await;
+    let seconds = 40;
+    let (from_s, to_s) = (12.0, seconds as f64 - 0.5);
+    let magnets = ["--magnet", "N1_1:10:40:27,0,0", "--magnet", "N3_1:10:40:0,23,0"];
+    let (take_m, rep_m) = record_v3("mag", seconds, &magnets, d, &session, &loc).await;
+    let (take_n, rep_n) = record_v3("nomag", seconds, &[], d, &session, &loc).await;
+    let start_m = rep_m[0]["start_us"].as_u64().unwrap();
+    let start_n = rep_n[0]["start_us"].as_u64().unwrap();
+    let tp = ["--filter", "vqf", "--tpose", "1:2.5"];
+    let fused = |take: &Path, name: &str, heading: &str| {
+        let out = d.join(name);
+        let mut a = tp.to_vec();
+        a.extend_from_slice(&["--heading", heading]);
+        fuse_to(take, &out, &a, d);
+        out
+    };
+    let m_rec = run_errors(&take_m, "m-recorded", start_m, from_s, to_s, d);
+    let m_con = run_errors(&fused(&take_m, "m-con", "constraints"), "m-con", start_m, from_s, to_s, d);
+    let m_only = run_errors(&fused(&take_m, "m-only", "constraints-only"), "m-only", start_m, from_s, to_s, d);
+    let n_rec = run_errors(&take_n, "n-recorded", start_n, from_s, to_s, d);
+    let n_mag = run_errors(&fused(&take_n, "n-mag", "mag"), "n-mag", start_n, from_s, to_s, d);
+    let n_con = run_errors(&fused(&take_n, "n-con", "constraints"), "n-con", start_n, from_s, to_s, d);
+    let n_only = run_errors(&fused(&take_n, "n-only", "constraints-only"), "n-only", start_n, from_s, to_s, d);
+    // The fused session records how its heading was made.
+    let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("m-con/session.json")).unwrap()).unwrap();
+    let joints = meta["fused"]["heading"]["joints"].as_array().unwrap();
+    let corrected: Vec<&str> = joints.iter().filter(|j| j["corrected"] == true).filter_map(|j| j["node"].as_str()).collect();
+    println!("fused.heading of --heading constraints: {}", serde_json::to_string_pretty(&meta["fused"]["heading"]).unwrap());
+
+    let rows: [(&str, &JointErrors); 7] = [
+        ("magnets, as recorded (bridge VQF 9D)", &m_rec),
+        ("magnets, fuse --heading constraints", &m_con),
+        ("magnets, fuse --heading constraints-only", &m_only),
+        ("no magnet, as recorded (bridge VQF 9D)", &n_rec),
+        ("no magnet, fuse --heading mag", &n_mag),
+        ("no magnet, fuse --heading constraints", &n_con),
+        ("no magnet, fuse --heading constraints-only", &n_only),
+    ];
+    println!("joint rotation error against the simulator's truth, t = {from_s}–{to_s} s, `run --tpose 1:2.5 --rate 60` (fuse --filter vqf --tpose 1:2.5):");
+    println!("| chain | all joints mean | p95 | right elbow N1_1 mean | p95 | right knee N3_1 mean | p95 |");
+    println!("|---|---|---|---|---|---|---|");
+    for (name, e) in rows {
+        println!(
+            "| {name} | {:.2}° | {:.2}° | {:.2}° | {:.2}° | {:.2}° | {:.2}° |",
+            mean(&e.rotation),
+            p95(&e.rotation),
+            node_mean(e, "N1_1"),
+            node_p95(e, "N1_1"),
+            node_mean(e, "N3_1"),
+            node_p95(e, "N3_1")
+        );
+    }
+    let nodes: Vec<&String> = n_mag.per_node_values.keys().collect();
+    println!("per joint, mean (p95):");
+    println!("| joint | {} |", rows.iter().map(|r| r.0).collect::<Vec<_>>().join(" | "));
+    println!("|---|{}", "---|".repeat(rows.len()));
+    for n in &nodes {
+        let cells: Vec<String> = rows.iter().map(|(_, e)| format!("{:.2}° ({:.2}°)", node_mean(e, n), node_p95(e, n))).collect();
+        println!("| {n} | {} |", cells.join(" | "));
+    }
+
+    let mut failures = Vec::new();
+    for (name, e) in rows {
+        if !(e.rotation.len() > 11 * 60 * 25) {
+            failures.push(format!("{name}: only {} joint samples", e.rotation.len()));
+        }
+    }
+    if corrected.len() != 4 {
+        failures.push(format!("--heading constraints corrected {corrected:?}, not the four hinges"));
+    }
+    // (b) with magnets and constraints: mean within 0.3° of the no-magnet chain, elbow and knee ≤ 2°.
+    let (mm, nm) = (mean(&m_con.rotation), mean(&n_mag.rotation));
+    if !(mm <= nm + 0.3) {
+        failures.push(format!("magnets, constraints: mean joint error {mm:.2}° > no magnet {nm:.2}° + 0.3°"));
+    }
+    for node in ["N1_1", "N3_1"] {
+        let v = node_mean(&m_con, node);
+        if !(v <= 2.0) {
+            failures.push(format!("magnets, constraints: {node} mean error {v:.2}° > 2.0°"));
+        }
+    }
+    // (c) no magnet: constraints no joint worse than mag by more than 0.1°.
+    for n in &nodes {
+        let (c, m) = (node_mean(&n_con, n), node_mean(&n_mag, n));
+        if !(c <= m + 0.1) {
+            failures.push(format!("no magnet: {n} with constraints {c:.2}° > mag {m:.2}° + 0.1°"));
+        }
+    }
+    if kept.is_some() {
+        std::mem::forget(tmp);
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
