@@ -43,6 +43,10 @@ use crate::tpose::MeanRotation;
 
 /// The estimator's sample rate (Hz): a multiple of its 5 Hz data rate.
 pub const GRID_HZ: f64 = 100.0;
+/// A hinge whose constraint residual (the angle between the joint axis seen from the parent and
+/// from the corrected child, mean after the first window) exceeds this (degrees) does not move as a
+/// hinge: its child is not corrected (a warning names it). A real knee stays within a few degrees.
+pub const MAX_RESIDUAL_DEG: f64 = 5.0;
 /// A grid point further than this (s) from P's or C's nearest samples is bridged by interpolation
 /// across the hole (counted, reported).
 const GRID_HOLE_S: f64 = 0.05;
@@ -503,6 +507,9 @@ fn correct_pair(
     let mut counts: BTreeMap<&'static str, u64> = BTreeMap::new();
     let mut ratings = (0.0, 0u64);
     let (mut grid, mut bridged) = (0u64, 0u64);
+    let (jp, jc) = (Vector3::from(axes.parent).normalize(), Vector3::from(axes.child).normalize());
+    let window_samples = (settings.window_time * GRID_HZ) as u64;
+    let mut residual = (0.0, 0u64);
     loop {
         let t = start + grid as f64 / GRID_HZ;
         bp.seek(t)?;
@@ -525,6 +532,17 @@ fn correct_pair(
             q_parent: to_wxyz(&qp),
             q_child: to_wxyz(&qc),
         };
+        if grid >= window_samples {
+            // The constraint's residual with the causal δ: the axis from both sides.
+            let (d, _) = est.current();
+            let a = qp * jp;
+            let b = rz(d) * qc * jc;
+            let r = a.angle(&b).to_degrees();
+            if r.is_finite() {
+                residual.0 += r;
+                residual.1 += 1;
+            }
+        }
         match est.push(&s) {
             Ok(Some(e)) => {
                 times.push(e.t);
@@ -552,6 +570,12 @@ fn correct_pair(
     }
     if let Some(i) = filt.iter().position(|d| !d.is_finite()) {
         return Ok(Err(format!("the estimate at t = {:.2} s is not finite", times[i])));
+    }
+    let residual_deg = (residual.1 > 0).then(|| residual.0 / residual.1 as f64);
+    if let Some(r) = residual_deg.filter(|r| *r > MAX_RESIDUAL_DEG) {
+        return Ok(Err(format!(
+            "the motion contradicts a hinge about the body's axis: the axis seen from the parent and from the child differ by {r:.1}° on average (over {MAX_RESIDUAL_DEG}°: a joint with more freedom, or a wrong axis); its heading is left to its own fusion"
+        )));
     }
 
     // Pass 2: C's corrected orientation at each of its frames.
@@ -587,6 +611,7 @@ fn correct_pair(
         "states": counts,
         "mean_rating": if ratings.1 > 0 { Some((ratings.0 / ratings.1 as f64 * 1e4).round() / 1e4) } else { None },
         "final_delta_deg": deg(last),
+        "residual_mean_deg": residual_deg.map(|r| (r * 1e3).round() / 1e3),
         "frames_written": written,
     });
     Ok(Ok((path, stats)))
