@@ -248,6 +248,39 @@ pub struct HingeAxes {
     pub child: [f64; 3],
 }
 
+/// The two axes of a 2-DoF joint with orthogonal axes (an elbow: flexion, then pronation), each
+/// in its own sensor's frame (normalised on use): the first is fixed in the parent (the flexion
+/// axis), the second in the child (the pronation axis, the forearm's long axis). The joint is
+/// `R(parent axis, α) · R(child axis, β)` from a reference pose in which the two axes are
+/// perpendicular; the sign of either axis does not matter (it flips α or β only).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TwoDofAxes {
+    pub parent: [f64; 3],
+    pub child: [f64; 3],
+}
+
+/// The joint whose constraint fixes the heading offset.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum JointAxes {
+    /// 1-DoF: one axis, seen from both sensors (the residual: [`HeadingSettings::constraint`]).
+    Hinge(HingeAxes),
+    /// 2-DoF: qmt's `euler` constraint, its 2-DoF default (the only 2-DoF one implemented here;
+    /// [`HeadingSettings::constraint`] does not apply).
+    TwoDof(TwoDofAxes),
+}
+
+impl From<HingeAxes> for JointAxes {
+    fn from(a: HingeAxes) -> JointAxes {
+        JointAxes::Hinge(a)
+    }
+}
+
+impl From<TwoDofAxes> for JointAxes {
+    fn from(a: TwoDofAxes) -> JointAxes {
+        JointAxes::TwoDof(a)
+    }
+}
+
 /// One sample of both segments.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HingeSample {
@@ -376,71 +409,132 @@ fn z_to(j: &Unit<Vector3<f64>>) -> Rot {
     shortest_arc(&Vector3::z_axis(), j)
 }
 
-/// Product of the joint axis's horizontal lengths in both earth frames.
-fn weight(q1: &Rot, q2: &Rot, j: &Vector3<f64>) -> f64 {
-    let v1 = q1 * j;
-    let v2 = q2 * j;
+/// Product of the joint axes' horizontal lengths in the two earth frames (`j1` seen from the
+/// parent, `j2` from the child).
+fn weight(q1: &Rot, q2: &Rot, j1: &Vector3<f64>, j2: &Vector3<f64>) -> f64 {
+    let v1 = q1 * j1;
+    let v2 = q2 * j2;
     v1.xy().norm() * v2.xy().norm()
 }
 
-/// The hinge constraint's residuals over a window and the one-axis Gauss–Newton solve.
+/// The joint's constraint: what the estimator's residual is.
+#[derive(Debug, Clone, Copy)]
+enum Model {
+    /// A hinge: the axis `j` in both sensors' (re-expressed) frames, `z_to_j` rotating z to it
+    /// (the frames in which the `euler_1d` residual is taken).
+    Hinge { constraint: HingeConstraint, j: Unit<Vector3<f64>>, z_to_j: Rot },
+    /// A 2-DoF joint (Laidig, Lehmann, Bégin, Seel, EMBC 2019; qmt `euler`): in the frame B1 of the
+    /// parent whose z is the flexion axis `j1` and the frame B2 of the child whose y is the
+    /// pronation axis `j2`, the relative orientation is `Rz(α) · Ry(β)`: its intrinsic `zxy` Euler
+    /// angle about x (the "carrying angle", `asin(j1 · j2)` in a common frame) vanishes.
+    TwoDof { j1: Unit<Vector3<f64>>, j2: Unit<Vector3<f64>>, b1: Rot, b2: Rot },
+}
+
+impl Model {
+    /// The axes whose horizontal lengths rate the window: (seen from the parent, from the child).
+    fn rating_axes(&self) -> (Vector3<f64>, Vector3<f64>) {
+        match *self {
+            Model::Hinge { j, .. } => (j.into_inner(), j.into_inner()),
+            Model::TwoDof { j1, j2, .. } => (j1.into_inner(), j2.into_inner()),
+        }
+    }
+}
+
+/// The constraint's residuals over a window and the one-parameter Gauss–Newton solve.
 struct Solver {
-    constraint: HingeConstraint,
+    model: Model,
     steps: usize,
-    /// The joint axis in both sensors' (re-expressed) frames.
-    j: Unit<Vector3<f64>>,
-    /// Rotates z to the joint axis: the frames in which the `euler_1d` residual is taken.
-    z_to_j: Rot,
 }
 
 impl Solver {
     fn residuals(&self, delta: f64, q1: &[Rot], q2: &[Rot], out: &mut Vec<f64>) {
         out.clear();
-        let j = self.j.into_inner();
-        match self.constraint {
+        let (constraint, j, z_to_j) = match self.model {
+            Model::Hinge { constraint, j, z_to_j } => (constraint, j, z_to_j),
+            Model::TwoDof { .. } => {
+                self.two_dof(delta, q1, q2, out, None);
+                return;
+            }
+        };
+        let jv = j.into_inner();
+        match constraint {
             HingeConstraint::Euler1d => {
                 let e2e1 = rz(delta);
                 for (a, b) in q1.iter().zip(q2) {
-                    let rel = (a * self.z_to_j).inverse() * e2e1 * (b * self.z_to_j);
+                    let rel = (a * z_to_j).inverse() * e2e1 * (b * z_to_j);
                     let (w, x, y, z) = (rel.w, rel.i, rel.j, rel.k);
                     // Intrinsic zxy Euler angles, second (about x) and third (about y), as qmt
                     // computes them; in gimbal lock the third is set to 0.
                     let second = (2.0 * (x * w + y * z)).clamp(-1.0, 1.0).asin();
                     let locked = (second - PI / 2.0).abs() < 1e-7 || (second + PI / 2.0).abs() < 1e-7;
                     let third = if locked { 0.0 } else { (2.0 * (y * w - x * z)).atan2(w * w - y * y - x * x + z * z) };
-                    out.push(weight(a, b, &j) * (second * second + third * third).sqrt());
+                    out.push(weight(a, b, &jv, &jv) * (second * second + third * third).sqrt());
                 }
             }
             HingeConstraint::Corr1d => {
                 for (a, b) in q1.iter().zip(q2) {
-                    let v1 = a * j;
-                    let v2 = b * j;
+                    let v1 = a * jv;
+                    let v2 = b * jv;
                     let heading = v2.y.atan2(v2.x) - v1.y.atan2(v1.x);
-                    out.push(wrap_to_pi(heading + delta) * weight(a, b, &j));
+                    out.push(wrap_to_pi(heading + delta) * weight(a, b, &jv, &jv));
                 }
             }
             HingeConstraint::Proj => {
                 let e2e1 = rz(delta);
                 for (a, b) in q1.iter().zip(q2) {
                     let hat = a.inverse() * e2e1 * b;
-                    let alpha = 2.0 * hat.imag().dot(&j).atan2(hat.w);
-                    let res = UnitQuaternion::from_axis_angle(&self.j, alpha).inverse() * hat;
-                    out.push(weight(a, b, &j) * 2.0 * res.w.clamp(-1.0, 1.0).acos());
+                    let alpha = 2.0 * hat.imag().dot(&jv).atan2(hat.w);
+                    let res = UnitQuaternion::from_axis_angle(&j, alpha).inverse() * hat;
+                    out.push(weight(a, b, &jv, &jv) * 2.0 * res.w.clamp(-1.0, 1.0).acos());
                 }
+            }
+        }
+    }
+
+    /// The 2-DoF residuals `weight · asin(2(xw + yz))` of `B1⁻¹ ⊗ Rz(δ) ⊗ B2` and, if asked, their
+    /// Jacobian as qmt 0.2.4 computes it: analytic, but of the unweighted angle and twice its
+    /// derivative (qmt differentiates `Rz(δ)` to a normalised quaternion, twice the true
+    /// derivative). The Gauss–Newton step `−Σ J e / Σ J²` is therefore not the weighted problem's
+    /// exact one; it is kept so that the estimates are qmt's.
+    fn two_dof(&self, delta: f64, q1: &[Rot], q2: &[Rot], out: &mut Vec<f64>, mut jac: Option<&mut Vec<f64>>) {
+        let Model::TwoDof { j1, j2, b1, b2 } = self.model else { unreachable!("a 2-DoF model") };
+        let (j1, j2) = (j1.into_inner(), j2.into_inner());
+        let e2e1 = rz(delta);
+        let (s, c) = (delta / 2.0).sin_cos();
+        // d/dδ of Rz(δ) = (cos δ/2, 0, 0, sin δ/2), normalised as qmt does (w first).
+        let d_rz = nalgebra::Quaternion::new(-s, 0.0, 0.0, c);
+        out.clear();
+        if let Some(jac) = jac.as_deref_mut() {
+            jac.clear();
+        }
+        for (a, b) in q1.iter().zip(q2) {
+            let s1 = (a * b1).inverse();
+            let s2 = b * b2;
+            let rel = s1 * e2e1 * s2;
+            let (w, x, y, z) = (rel.w, rel.i, rel.j, rel.k);
+            let arg = 2.0 * (x * w + y * z);
+            out.push(weight(a, b, &j1, &j2) * arg.clamp(-1.0, 1.0).asin());
+            if let Some(jac) = jac.as_deref_mut() {
+                let dq = s1.quaternion() * d_rz * s2.quaternion();
+                let d = 2.0 * (dq.i * w + x * dq.w + dq.j * z + y * dq.k) / (1.0 - arg * arg).sqrt();
+                // At a carrying angle of ±90° the angle is not differentiable: no information.
+                jac.push(if d.is_finite() { d } else { 0.0 });
             }
         }
     }
 
     /// Residuals and their derivative by δ (analytic for `1d_corr`, forward differences otherwise).
     fn residuals_and_jacobian(&self, delta: f64, q1: &[Rot], q2: &[Rot], e: &mut Vec<f64>, jac: &mut Vec<f64>) {
-        self.residuals(delta, q1, q2, e);
-        match self.constraint {
-            HingeConstraint::Corr1d => {
-                let j = self.j.into_inner();
+        match self.model {
+            Model::TwoDof { .. } => self.two_dof(delta, q1, q2, e, Some(jac)),
+            Model::Hinge { constraint: HingeConstraint::Corr1d, j, .. } => {
+                self.residuals(delta, q1, q2, e);
+                let j = j.into_inner();
                 jac.clear();
-                jac.extend(q1.iter().zip(q2).map(|(a, b)| weight(a, b, &j)));
+                jac.extend(q1.iter().zip(q2).map(|(a, b)| weight(a, b, &j, &j)));
             }
-            _ => {
+            Model::Hinge { .. } => {
+                self.residuals(delta, q1, q2, e);
                 self.residuals(delta + JACOBIAN_EPS, q1, q2, jac);
                 for (d, r) in jac.iter_mut().zip(e.iter()) {
                     *d = (*d - r) / JACOBIAN_EPS;
@@ -467,11 +561,11 @@ impl Solver {
                 delta += step;
             }
         }
-        let j = self.j.into_inner();
+        let (j1, j2) = self.model.rating_axes();
         let rating = if q1.is_empty() {
             0.0
         } else {
-            (q1.iter().zip(q2).map(|(a, b)| weight(a, b, &j).powi(2)).sum::<f64>() / q1.len() as f64).sqrt()
+            (q1.iter().zip(q2).map(|(a, b)| weight(a, b, &j1, &j2).powi(2)).sum::<f64>() / q1.len() as f64).sqrt()
         };
         (wrap_to_2pi(delta), rating, cost)
     }
@@ -537,15 +631,15 @@ impl StillnessHold {
     }
 }
 
-/// The causal estimator for one hinge joint: push one sample at a time.
+/// The causal estimator for one joint (a hinge or a 2-DoF joint): push one sample at a time.
 #[derive(Debug, Clone)]
-pub struct HingeHeading {
+pub struct JointHeading {
     settings: HeadingSettings,
     rate: f64,
     steps: Steps,
-    solver_axis: Unit<Vector3<f64>>,
-    z_to_j: Rot,
-    /// Re-expresses the child sensor's frame so that the axis has the parent's coordinates.
+    model: Model,
+    /// Re-expresses the child sensor's frame so that a hinge's axis has the parent's coordinates
+    /// (identity for a 2-DoF joint).
     child_frame: Rot,
     /// The last `window + 1` samples (parent, re-expressed child).
     window: VecDeque<(Rot, Rot)>,
@@ -564,16 +658,34 @@ pub struct HingeHeading {
     scratch: (Vec<Rot>, Vec<Rot>),
 }
 
-impl HingeHeading {
-    /// An estimator for samples at `rate` Hz.
-    pub fn new(settings: HeadingSettings, axes: HingeAxes, rate: f64) -> Result<HingeHeading, HeadingError> {
+/// The estimator's name from when it only knew hinges.
+pub type HingeHeading = JointHeading;
+
+/// One sample of both segments of any joint.
+pub type JointSample = HingeSample;
+
+impl JointHeading {
+    /// An estimator for samples at `rate` Hz, for a hinge ([`HingeAxes`]) or a 2-DoF joint
+    /// ([`TwoDofAxes`]).
+    pub fn new(settings: HeadingSettings, axes: impl Into<JointAxes>, rate: f64) -> Result<JointHeading, HeadingError> {
         let steps = Steps::new(&settings, rate)?;
-        let j1 = axis_unit(axes.parent, Segment::Parent)?;
-        let j2 = axis_unit(axes.child, Segment::Child)?;
-        Ok(HingeHeading {
-            z_to_j: z_to(&j1),
-            child_frame: shortest_arc(&j1, &j2),
-            solver_axis: j1,
+        let (model, child_frame) = match axes.into() {
+            JointAxes::Hinge(axes) => {
+                let j1 = axis_unit(axes.parent, Segment::Parent)?;
+                let j2 = axis_unit(axes.child, Segment::Child)?;
+                (Model::Hinge { constraint: settings.constraint, j: j1, z_to_j: z_to(&j1) }, shortest_arc(&j1, &j2))
+            }
+            JointAxes::TwoDof(axes) => {
+                let j1 = axis_unit(axes.parent, Segment::Parent)?;
+                let j2 = axis_unit(axes.child, Segment::Child)?;
+                let b1 = z_to(&j1);
+                let b2 = shortest_arc(&Vector3::y_axis(), &j2);
+                (Model::TwoDof { j1, j2, b1, b2 }, Rot::identity())
+            }
+        };
+        Ok(JointHeading {
+            model,
+            child_frame,
             window: VecDeque::with_capacity(steps.window + 1),
             gyro_norms: VecDeque::with_capacity(steps.stillness + 1),
             n: 0,
@@ -667,7 +779,7 @@ impl HingeHeading {
                 q1s.push(a);
                 q2s.push(b);
             }
-            let solver = Solver { constraint: set.constraint, steps: set.optimizer_steps, j: self.solver_axis, z_to_j: self.z_to_j };
+            let solver = Solver { model: self.model, steps: set.optimizer_steps };
             let (mut delta, mut rating, cost) = solver.estimate(q1s, q2s, self.prev_delta);
             if startup {
                 let (delta2, _, cost2) = solver.estimate(q1s, q2s, self.prev_delta + PI);
@@ -704,6 +816,19 @@ impl HingeHeading {
         }
     }
 
+    /// How far the two orientations are from satisfying the joint's constraint at δ, rad, ≥ 0
+    /// (orientations as pushed: sensor to its own earth frame; the child's corrected one is
+    /// `Rz(δ) ⊗ q_child`). A hinge: the angle between its axis seen from the parent and from the
+    /// corrected child. A 2-DoF joint: `|asin(j1 · j2)|`, how far the flexion axis (parent) and
+    /// the pronation axis (corrected child) are from perpendicular — its carrying angle.
+    pub fn residual(&self, q_parent: &Rot, q_child: &Rot, delta: f64) -> f64 {
+        let q2 = rz(delta) * q_child * self.child_frame;
+        match self.model {
+            Model::Hinge { j, .. } => (q_parent * j.into_inner()).angle(&(q2 * j.into_inner())),
+            Model::TwoDof { j1, j2, .. } => (q_parent * j1.into_inner()).dot(&(q2 * j2.into_inner())).clamp(-1.0, 1.0).asin().abs(),
+        }
+    }
+
     /// `Rz(δ) ⊗ q_child` with the current δ.
     pub fn correct(&self, q_child: &Rot) -> Rot {
         rz(self.current().0) * q_child
@@ -736,8 +861,9 @@ pub struct HingeCorrection {
     pub estimates: Vec<HeadingEstimate>,
 }
 
-/// The offline correction of a whole recording (drives [`HingeHeading`], then interpolates).
-pub fn correct_hinge(settings: &HeadingSettings, axes: HingeAxes, input: HingeInputs<'_>) -> Result<HingeCorrection, HeadingError> {
+/// The offline correction of a whole recording of a hinge or a 2-DoF joint (drives
+/// [`JointHeading`], then interpolates).
+pub fn correct_hinge(settings: &HeadingSettings, axes: impl Into<JointAxes>, input: HingeInputs<'_>) -> Result<HingeCorrection, HeadingError> {
     let n = input.t.len();
     for (name, len) in [
         ("gyr_parent", input.gyr_parent.len()),
@@ -763,7 +889,7 @@ pub fn correct_hinge(settings: &HeadingSettings, axes: HingeAxes, input: HingeIn
         }
     }
     let rate = 1.0 / dt;
-    let mut est = HingeHeading::new(settings.clone(), axes, rate)?;
+    let mut est = JointHeading::new(settings.clone(), axes, rate)?;
     if n <= est.steps.window {
         return Err(HeadingError::TooShort { samples: n, needed: est.steps.window + 1, rate });
     }

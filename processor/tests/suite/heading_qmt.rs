@@ -20,7 +20,7 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use mocap_body::rotation::{from_wxyz, to_wxyz, Rot};
-use mocap_process::heading::{correct_hinge, HeadingSettings, HeadingState, HingeAxes, HingeConstraint, HingeInputs};
+use mocap_process::heading::{correct_hinge, HeadingSettings, HeadingState, HingeAxes, HingeConstraint, HingeInputs, JointAxes, TwoDofAxes};
 use nalgebra::{UnitQuaternion, Vector3};
 
 const RATE: f64 = 100.0;
@@ -59,7 +59,17 @@ struct Hinge {
     q6d: [Vec<[f64; 4]>; 2],
     /// Truth, sensor → earth.
     truth: [Vec<Rot>; 2],
-    axes: HingeAxes,
+    axes: JointAxes,
+}
+
+impl Hinge {
+    /// The two axes in their sensors' frames, as the reference script's header takes them.
+    fn axis_pair(&self) -> ([f64; 3], [f64; 3]) {
+        match self.axes {
+            JointAxes::Hinge(a) => (a.parent, a.child),
+            JointAxes::TwoDof(a) => (a.parent, a.child),
+        }
+    }
 }
 
 /// Motion amplitude: walking, a smooth pause from 40 to 46 s, walking again.
@@ -83,7 +93,33 @@ fn segments(t: f64) -> (Rot, Rot) {
     (thigh, shank)
 }
 
+/// Segment orientations (upper arm, forearm) of a right arm (T-pose: along −y), the elbow a
+/// 2-DoF joint: flexion 0–110° about the upper arm's z (vertical in the T-pose), then pronation
+/// ±30° about the forearm's own long axis (−y), the simulator's `Rz · Ry` order. The arm hangs
+/// ~50° below the T-pose and swings, so that neither axis stays vertical.
+fn elbow_segments(t: f64) -> (Rot, Rot) {
+    let a = envelope(t);
+    let w = 2.0 * PI;
+    let heading = 0.6 * (2.0 * PI * t / 25.0).sin() + 0.02 * t;
+    let upper = rz(heading)
+        * rot(Vector3::x(), -0.9 - a * 0.35 * (w * 0.4 * t).sin())
+        * rot(Vector3::y(), a * 0.5 * (w * 0.3 * t + 0.4).sin())
+        * rz(a * 0.3 * (w * 0.5 * t + 1.2).sin());
+    let flex = a * 55f64.to_radians() * (1.0 - (w * 0.5 * t).cos());
+    let pron = a * 30f64.to_radians() * (w * 0.35 * t + 0.8).sin();
+    let forearm = upper * rz(flex) * rot(-Vector3::y(), pron);
+    (upper, forearm)
+}
+
 fn simulate() -> Hinge {
+    simulate_joint(segments, |m| HingeAxes { parent: (m[0].inverse() * Vector3::y()).into(), child: (m[1].inverse() * Vector3::y()).into() }.into())
+}
+
+fn simulate_elbow() -> Hinge {
+    simulate_joint(elbow_segments, |m| TwoDofAxes { parent: (m[0].inverse() * Vector3::z()).into(), child: (m[1].inverse() * -Vector3::y()).into() }.into())
+}
+
+fn simulate_joint(segments: fn(f64) -> (Rot, Rot), axes: impl Fn(&[Rot; 2]) -> JointAxes) -> Hinge {
     let mounts = [
         rot(Vector3::new(0.3, -0.8, 0.5), 1.9),
         rot(Vector3::new(-0.6, 0.2, 0.9), 2.6),
@@ -107,10 +143,7 @@ fn simulate() -> Hinge {
         gyr: [Vec::new(), Vec::new()],
         q6d: [Vec::new(), Vec::new()],
         truth: [Vec::new(), Vec::new()],
-        axes: HingeAxes {
-            parent: (mounts[0].inverse() * Vector3::y()).into(),
-            child: (mounts[1].inverse() * Vector3::y()).into(),
-        },
+        axes: axes(&mounts),
     };
     for i in 0..n {
         let t = i as f64 * h;
@@ -164,17 +197,13 @@ fn wrapped_deg(a: f64) -> f64 {
     (a + PI).rem_euclid(2.0 * PI) - PI
 }
 
-#[test]
-fn issue23_hinge_heading_correction_equals_qmt_heading_correction() {
-    let Some(py) = python_with_qmt() else {
-        println!("SKIPPED hinge heading vs qmt: no Python with qmt 0.2.4, numpy and scipy (set MOCAP_REF_PYTHON)");
-        return;
-    };
-    let h = simulate();
+/// Writes the joint's inputs, runs the reference script (with `--joint JOINT`) and returns the
+/// directory of its CSVs (kept alive by the returned temp dir).
+fn run_qmt(py: &str, h: &Hinge, joint: &str) -> (tempfile::TempDir, PathBuf) {
     let tmp = tempfile::tempdir().expect("temp dir");
-    let input = tmp.path().join("hinge.txt");
+    let input = tmp.path().join("joint.txt");
     let mut text = String::new();
-    let (a, b) = (h.axes.parent, h.axes.child);
+    let (a, b) = h.axis_pair();
     writeln!(text, "# {} {} {} {} {} {}", a[0], a[1], a[2], b[0], b[1], b[2]).unwrap();
     for i in 0..h.t.len() {
         write!(text, "{}", h.t[i]).unwrap();
@@ -186,46 +215,106 @@ fn issue23_hinge_heading_correction_equals_qmt_heading_correction() {
     std::fs::write(&input, text).expect("write inputs");
     let out = tmp.path().join("qmt");
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/ref/heading_qmt_ref.py");
-    let o = Command::new(&py).arg(&script).arg("--input").arg(&input).arg("--out").arg(&out).output().expect("run python");
+    let o = Command::new(py).arg(&script).arg("--input").arg(&input).arg("--out").arg(&out).arg("--joint").arg(joint).output().expect("run python");
     assert!(o.status.success(), "heading_qmt_ref.py: {}", String::from_utf8_lossy(&o.stderr));
+    (tmp, out)
+}
 
-    let window_end = HeadingSettings::default().window_time;
+/// Compares ours with qmt's CSVs for one constraint: asserts the same instants and states, prints
+/// and returns the max differences (filtered δ, corrected child; degrees, after the first window).
+fn compare_with_qmt(h: &Hinge, settings: &HeadingSettings, out: &std::path::Path, name: &str) -> (f64, f64) {
+    let ours = correct_hinge(settings, h.axes, inputs(h)).expect("correct_hinge");
+    let est = read_csv(&out.join(format!("{name}_est.csv")));
+    let corr = read_csv(&out.join(format!("{name}_corr.csv")));
+    assert_eq!(est.len(), ours.estimates.len(), "{name}: estimation instants");
+    assert_eq!(corr.len(), h.t.len(), "{name}: samples");
+    let window_end = settings.window_time;
+    let (mut max_filt, mut max_raw, mut max_q) = (0.0f64, 0.0f64, 0.0f64);
+    let mut states_differ = 0;
+    for (e, r) in ours.estimates.iter().zip(&est) {
+        assert_eq!(e.index, r[0] as usize, "{name}: estimation instants differ");
+        if e.state.qmt_code() != r[5] as u8 {
+            states_differ += 1;
+        }
+        if std::env::var("DBG").is_ok() {
+            let tru = 30.0 - 40.0 * e.t / 60.0 - if e.t >= 20.0 { 15.0 } else { 0.0 };
+            println!("DBG {name} t {:.1} ours raw {:.2} filt {:.2} rating {:.3} | qmt raw {:.2} filt {:.2} rating {:.3} | true {tru:.2}", e.t, e.delta.to_degrees(), e.delta_filt.to_degrees(), e.rating, r[2].to_degrees(), r[3].to_degrees(), r[4]);
+        }
+        if e.t >= window_end {
+            max_filt = max_filt.max(wrapped_deg(e.delta_filt - r[3]).abs().to_degrees());
+            max_raw = max_raw.max(wrapped_deg(e.delta - r[2]).abs().to_degrees());
+        }
+    }
+    for (i, r) in corr.iter().enumerate() {
+        if h.t[i] >= window_end {
+            let theirs = q([r[1], r[2], r[3], r[4]]);
+            max_q = max_q.max(q(ours.q_child_corrected[i]).angle_to(&theirs).to_degrees());
+        }
+    }
+    let still = ours.estimates.iter().filter(|e| e.state == HeadingState::Still).count();
+    println!(
+        "qmt {name}: max |Δδ_filt| {max_filt:.2e}°, max |Δδ_raw| {max_raw:.2e}°, max corrected child {max_q:.2e}° \
+         ({} instants, {still} still, {states_differ} states differ)",
+        est.len()
+    );
+    assert_eq!(states_differ, 0, "{name}: states differ from qmt's");
+    assert!(still > 0, "{name}: the pause should be detected as stillness");
+    (max_filt, max_q)
+}
+
+#[test]
+fn issue23_hinge_heading_correction_equals_qmt_heading_correction() {
+    let Some(py) = python_with_qmt() else {
+        println!("SKIPPED hinge heading vs qmt: no Python with qmt 0.2.4, numpy and scipy (set MOCAP_REF_PYTHON)");
+        return;
+    };
+    let h = simulate();
+    let (_tmp, out) = run_qmt(&py, &h, "hinge");
     for constraint in [HingeConstraint::Euler1d, HingeConstraint::Corr1d, HingeConstraint::Proj] {
         let settings = HeadingSettings { constraint, ..HeadingSettings::default() };
-        let ours = correct_hinge(&settings, h.axes, inputs(&h)).expect("correct_hinge");
-        let est = read_csv(&out.join(format!("{constraint}_est.csv")));
-        let corr = read_csv(&out.join(format!("{constraint}_corr.csv")));
-        assert_eq!(est.len(), ours.estimates.len(), "{constraint}: estimation instants");
-        assert_eq!(corr.len(), h.t.len(), "{constraint}: samples");
-        let (mut max_filt, mut max_raw, mut max_q) = (0.0f64, 0.0f64, 0.0f64);
-        let mut states_differ = 0;
-        for (e, r) in ours.estimates.iter().zip(&est) {
-            assert_eq!(e.index, r[0] as usize, "{constraint}: estimation instants differ");
-            if e.state.qmt_code() != r[5] as u8 {
-                states_differ += 1;
-            }
-            if e.t >= window_end {
-                max_filt = max_filt.max(wrapped_deg(e.delta_filt - r[3]).abs().to_degrees());
-                max_raw = max_raw.max(wrapped_deg(e.delta - r[2]).abs().to_degrees());
-            }
-        }
-        for (i, r) in corr.iter().enumerate() {
-            if h.t[i] >= window_end {
-                let theirs = q([r[1], r[2], r[3], r[4]]);
-                max_q = max_q.max(q(ours.q_child_corrected[i]).angle_to(&theirs).to_degrees());
-            }
-        }
-        let still = ours.estimates.iter().filter(|e| e.state == HeadingState::Still).count();
-        println!(
-            "qmt {constraint}: max |Δδ_filt| {max_filt:.2e}°, max |Δδ_raw| {max_raw:.2e}°, max corrected child {max_q:.2e}° \
-             ({} instants, {still} still, {states_differ} states differ)",
-            est.len()
-        );
-        assert_eq!(states_differ, 0, "{constraint}: states differ from qmt's");
-        assert!(still > 0, "{constraint}: the pause should be detected as stillness");
+        let (max_filt, max_q) = compare_with_qmt(&h, &settings, &out, constraint.qmt_name());
         assert!(max_filt <= 0.1, "{constraint}: filtered δ differs from qmt's by {max_filt}°");
         assert!(max_q <= 0.1, "{constraint}: corrected child differs from qmt's by {max_q}°");
     }
+}
+
+/// The 2-DoF elbow (flexion then pronation, Laidig et al. EMBC 2019) against qmt's 2-DoF
+/// default, `euler`, its joint matrix [flexion axis in the upper-arm sensor, pronation axis in the
+/// forearm sensor].
+#[test]
+fn issue23_two_dof_heading_correction_equals_qmt_heading_correction() {
+    let Some(py) = python_with_qmt() else {
+        println!("SKIPPED 2-DoF heading vs qmt: no Python with qmt 0.2.4, numpy and scipy (set MOCAP_REF_PYTHON)");
+        return;
+    };
+    let h = simulate_elbow();
+    let (_tmp, out) = run_qmt(&py, &h, "2dof");
+    let (max_filt, max_q) = compare_with_qmt(&h, &HeadingSettings::default(), &out, "euler");
+    assert!(max_filt <= 0.1, "2-DoF euler: filtered δ differs from qmt's by {max_filt}°");
+    assert!(max_q <= 0.1, "2-DoF euler: corrected child differs from qmt's by {max_q}°");
+}
+
+/// Without Python: the 2-DoF correction removes the injected heading drift from the elbow.
+#[test]
+fn issue23_two_dof_heading_correction_removes_the_heading_drift_from_the_elbow() {
+    let h = simulate_elbow();
+    let before = (0..h.t.len()).filter(|&i| h.t[i] >= 10.0).map(|i| relative_error_deg(&h, i, h.q6d[1][i])).fold(0.0, f64::max);
+    assert!(before > 20.0, "the injected drift should be tens of degrees, is {before}°");
+    let out = correct_hinge(&HeadingSettings::default(), h.axes, inputs(&h)).expect("correct_hinge");
+    let mut line = format!("elbow relative-orientation error: uncorrected max {before:.1}° after 10 s; 2-DoF corrected");
+    for (from, to, what) in [(10.0, 20.0, "10–20 s"), (20.0, 30.0, "20–30 s (15° step at 20 s)"), (30.0, SECONDS, "30–60 s")] {
+        let errs: Vec<f64> = (0..h.t.len()).filter(|&i| h.t[i] >= from && h.t[i] < to).map(|i| relative_error_deg(&h, i, out.q_child_corrected[i])).collect();
+        assert!(errs.iter().all(|e| e.is_finite()), "not finite");
+        let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+        let max = errs.iter().copied().fold(0.0, f64::max);
+        write!(line, "; {what} mean {mean:.2}° max {max:.2}°").unwrap();
+        if from >= 30.0 {
+            // Measured 1.46° mean, 5.6° max: the 2-DoF window observes δ less well than the knee's
+            // hinge (qmt's estimates, equal to ours, trail the 0.67°/s drift by 1–2°).
+            assert!(mean <= 2.0 && max <= 6.5, "2-DoF: {what}: mean {mean}°, max {max}° after convergence");
+        }
+    }
+    println!("{line}");
 }
 
 #[test]
