@@ -14,13 +14,19 @@
 //!
 //! **Joints.** A body file may describe the joint between each node and its parent (`"joints"`, one
 //! entry per non-anchor node, keyed by the child node): `"type": "hinge"` with an `"axis"` (body
-//! frame, T-pose, positive rotation about it flexes the joint), or `"type": "ball"` with no axis.
-//! Hinges are what the heading correction uses (`mocap_process::heading`): the child's heading
-//! follows its parent's through the axis. The field is optional; a body without it loads and
+//! frame, T-pose, positive rotation about it flexes the joint), `"type": "hinge2"` with `"axes":
+//! [[parent axis], [child axis]]` (a 2-DoF joint with two perpendicular axes, body frame at the
+//! T-pose: the joint is `R(parent axis, α) · R(child axis, β)` — first about the axis fixed in the
+//! parent, then about the axis fixed in the child, which turns with the first rotation; an
+//! elbow's flexion then its forearm's pronation), or `"type": "ball"` with no axis. Hinges and
+//! hinge2 joints are what the heading correction uses (`mocap_process::heading`): the child's
+//! heading follows its parent's through the joint's constraint. The sign of a hinge2 axis only
+//! flips the sign of its angle (the constraint, "the two axes stay perpendicular", is the same). The field is optional; a body without it loads and
 //! reports [`NO_JOINTS_NOTE`] ([`Body::joints_note`]); a body with it must give every non-anchor node
 //! exactly one joint. The built-in body: knees are hinges about +y (the leg hangs along −z; flexion
-//! swings the shank back); elbows are hinges about the vertical, +z for the right and −z for the
-//! left, because the T-pose is taken with the elbow crease facing forward (palms forward, or palms
+//! swings the shank back); elbows are hinge2 joints: flexion about the vertical, +z for the right
+//! and −z for the left, then pronation about the forearm's long axis (elbow to wrist: −y right,
+//! +y left) — the order of the simulator's `Rz(flexion) · Ry(pronation)` — because the T-pose is taken with the elbow crease facing forward (palms forward, or palms
 //! down by pronating the forearm, which turns the forearm about its own length and leaves the
 //! elbow's axis where it is): bending the elbows from that pose swings the forearms forward in the
 //! horizontal plane. A T-pose with the palms up (upper arm rotated outwards, crease up) would turn
@@ -82,9 +88,14 @@ struct JointSpec {
     node: String,
     #[serde(rename = "type")]
     kind: String,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     axis: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    axes: Option<[[f64; 3]; 2]>,
 }
+
+/// How far from perpendicular a hinge2 joint's two axes may be, degrees.
+pub const HINGE2_PERPENDICULAR_TOLERANCE_DEG: f64 = 1.0;
 
 /// What [`Body::joints_note`] says of a body without a joints description.
 pub const NO_JOINTS_NOTE: &str = "no joints: no heading correction possible";
@@ -94,6 +105,9 @@ pub const NO_JOINTS_NOTE: &str = "no joints: no heading correction possible";
 pub enum JointKind {
     /// One degree of freedom about `axis` (unit, body frame at the T-pose; positive flexes).
     Hinge { axis: [f64; 3] },
+    /// Two degrees of freedom: about `axes[0]` (fixed in the parent), then about `axes[1]` (fixed in
+    /// the child); unit, perpendicular, body frame at the T-pose.
+    Hinge2 { axes: [[f64; 3]; 2] },
     /// Three rotational degrees of freedom.
     Ball,
 }
@@ -108,8 +122,9 @@ pub struct Joint {
 impl Joint {
     fn to_spec(&self) -> JointSpec {
         match self.kind {
-            JointKind::Hinge { axis } => JointSpec { node: self.node.clone(), kind: "hinge".into(), axis: Some(axis) },
-            JointKind::Ball => JointSpec { node: self.node.clone(), kind: "ball".into(), axis: None },
+            JointKind::Hinge { axis } => JointSpec { node: self.node.clone(), kind: "hinge".into(), axis: Some(axis), axes: None },
+            JointKind::Hinge2 { axes } => JointSpec { node: self.node.clone(), kind: "hinge2".into(), axis: None, axes: Some(axes) },
+            JointKind::Ball => JointSpec { node: self.node.clone(), kind: "ball".into(), axis: None, axes: None },
         }
     }
 }
@@ -213,18 +228,30 @@ impl Body {
             if joints[i].is_some() {
                 return Err(err(&spec.node, "listed twice".into()));
             }
-            let kind = match (spec.kind.as_str(), spec.axis) {
-                ("hinge", Some(axis)) => {
-                    let norm = axis.iter().map(|v| v * v).sum::<f64>().sqrt();
-                    if !norm.is_finite() || norm < 1e-9 {
-                        return Err(err(&spec.node, format!("hinge axis {axis:?} must be finite and non-zero")));
-                    }
-                    JointKind::Hinge { axis: axis.map(|v| v / norm) }
+            let unit = |what: &str, axis: [f64; 3]| {
+                let norm = axis.iter().map(|v| v * v).sum::<f64>().sqrt();
+                if !norm.is_finite() || norm < 1e-9 {
+                    return Err(err(&spec.node, format!("{what} {axis:?} must be finite and non-zero")));
                 }
-                ("hinge", None) => return Err(err(&spec.node, "a hinge needs an \"axis\" (body frame, T-pose)".into())),
-                ("ball", None) => JointKind::Ball,
-                ("ball", Some(_)) => return Err(err(&spec.node, "a ball joint has no axis; give none, or make it a hinge".into())),
-                (other, _) => return Err(err(&spec.node, format!("unknown type {other:?} (hinge or ball)"))),
+                Ok(axis.map(|v| v / norm))
+            };
+            let kind = match (spec.kind.as_str(), spec.axis, spec.axes) {
+                ("hinge", Some(axis), None) => JointKind::Hinge { axis: unit("hinge axis", axis)? },
+                ("hinge", None, None) => return Err(err(&spec.node, "a hinge needs an \"axis\" (body frame, T-pose)".into())),
+                ("hinge", _, Some(_)) => return Err(err(&spec.node, "a hinge has one \"axis\", not \"axes\" (or make it a hinge2)".into())),
+                ("hinge2", None, Some([a, b])) => {
+                    let (a, b) = (unit("hinge2 parent axis", a)?, unit("hinge2 child axis", b)?);
+                    let dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+                    let off = 90.0 - dot.clamp(-1.0, 1.0).acos().to_degrees();
+                    if off.abs() > HINGE2_PERPENDICULAR_TOLERANCE_DEG {
+                        return Err(err(&spec.node, format!("hinge2 axes {a:?} and {b:?} are {:.1}° from perpendicular (at most {HINGE2_PERPENDICULAR_TOLERANCE_DEG}°)", off.abs())));
+                    }
+                    JointKind::Hinge2 { axes: [a, b] }
+                }
+                ("hinge2", _, _) => return Err(err(&spec.node, "a hinge2 needs \"axes\": [[parent axis], [child axis]] (body frame, T-pose) and no \"axis\"".into())),
+                ("ball", None, None) => JointKind::Ball,
+                ("ball", _, _) => return Err(err(&spec.node, "a ball joint has no axis; give none, or make it a hinge".into())),
+                (other, _, _) => return Err(err(&spec.node, format!("unknown type {other:?} (hinge, hinge2 or ball)"))),
             };
             joints[i] = Some(Joint { node: spec.node.clone(), kind });
         }
@@ -250,7 +277,17 @@ impl Body {
         (0..self.nodes.len())
             .filter_map(|i| match self.joint(i)?.kind {
                 JointKind::Hinge { axis } => Some((i, axis)),
+                JointKind::Hinge2 { .. } | JointKind::Ball => None,
+            })
+            .collect()
+    }
+
+    /// The joints with a heading constraint (hinges and hinge2 joints): (node index, kind).
+    pub fn constrained_joints(&self) -> Vec<(usize, JointKind)> {
+        (0..self.nodes.len())
+            .filter_map(|i| match self.joint(i)?.kind {
                 JointKind::Ball => None,
+                k => Some((i, k)),
             })
             .collect()
     }
@@ -468,15 +505,37 @@ mod tests {
     }
 
     #[test]
-    fn table1_joints_are_hinges_at_elbows_and_knees() {
+    fn table1_joints_are_hinges_at_knees_and_hinge2_at_elbows() {
         let b = Body::table1();
         assert!(b.has_joints() && b.joints_note().is_none());
+        let two: Vec<(String, JointKind)> = b
+            .constrained_joints()
+            .into_iter()
+            .filter(|(_, k)| matches!(k, JointKind::Hinge2 { .. }))
+            .map(|(i, k)| (b.nodes()[i].segment.clone(), k))
+            .collect();
+        assert_eq!(
+            two,
+            vec![
+                ("right_forearm".to_string(), JointKind::Hinge2 { axes: [[0.0, 0.0, 1.0], [0.0, -1.0, 0.0]] }),
+                ("left_forearm".to_string(), JointKind::Hinge2 { axes: [[0.0, 0.0, -1.0], [0.0, 1.0, 0.0]] }),
+            ]
+        );
+        // The elbows' flexion swings the forearms forward; the second axis is the forearm's length.
+        for (i, k) in b.constrained_joints() {
+            let n = &b.nodes()[i];
+            if let JointKind::Hinge2 { axes } = k {
+                let r = nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axes[0].into()), 0.5);
+                assert!((r * nalgebra::Vector3::from(n.direction)).x > 0.4, "{}", n.segment);
+                assert_eq!(axes[1], n.direction, "{}", n.segment);
+            }
+        }
+        let again = Body::from_json_str(&b.to_json().to_string(), "meta").unwrap();
+        assert_eq!(again.constrained_joints(), b.constrained_joints());
         let hinges: Vec<(String, [f64; 3])> = b.hinges().into_iter().map(|(i, a)| (b.nodes()[i].segment.clone(), a)).collect();
         assert_eq!(
             hinges,
             vec![
-                ("right_forearm".to_string(), [0.0, 0.0, 1.0]),
-                ("left_forearm".to_string(), [0.0, 0.0, -1.0]),
                 ("right_shank".to_string(), [0.0, 1.0, 0.0]),
                 ("left_shank".to_string(), [0.0, 1.0, 0.0]),
             ]
@@ -485,7 +544,7 @@ mod tests {
         for i in 1..b.nodes().len() {
             assert!(b.joint(i).is_some(), "{}", b.nodes()[i].id);
         }
-        // A hinge's positive rotation flexes: the forearms swing forward, the shanks back.
+        // A hinge's positive rotation flexes: the shanks swing back.
         for (i, axis) in b.hinges() {
             let n = &b.nodes()[i];
             let r = nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis.into()), 0.5);
@@ -524,6 +583,14 @@ mod tests {
         assert!(e.contains("\"A1_0\"") && e.contains("non-zero"), "{e}");
         let e = err(r#"{"node":"A0_1","type":"saddle"},{"node":"A1_0","type":"ball"}"#);
         assert!(e.contains("\"A0_1\"") && e.contains("saddle"), "{e}");
+        let ok = load(r#"{"node":"A0_1","type":"ball"},{"node":"A1_0","type":"hinge2","axes":[[0,0,2],[0,-1,0]]}"#).unwrap();
+        assert_eq!(ok.constrained_joints(), vec![(2, JointKind::Hinge2 { axes: [[0.0, 0.0, 1.0], [0.0, -1.0, 0.0]] })]);
+        let e = err(r#"{"node":"A0_1","type":"ball"},{"node":"A1_0","type":"hinge2","axes":[[0,0,1],[0,1,0.2]]}"#);
+        assert!(e.contains("\"A1_0\"") && e.contains("perpendicular"), "{e}");
+        let e = err(r#"{"node":"A0_1","type":"ball"},{"node":"A1_0","type":"hinge2","axis":[0,0,1]}"#);
+        assert!(e.contains("\"A1_0\"") && e.contains("needs \"axes\""), "{e}");
+        let e = err(r#"{"node":"A0_1","type":"ball"},{"node":"A1_0","type":"hinge2","axes":[[0,0,1],[0,0,0]]}"#);
+        assert!(e.contains("\"A1_0\"") && e.contains("child axis"), "{e}");
         let e = err(r#"{"node":"A0_0","type":"ball"}"#);
         assert!(e.contains("\"A0_0\"") && e.contains("anchor"), "{e}");
         let e = err(r#"{"node":"B9_0","type":"ball"}"#);
