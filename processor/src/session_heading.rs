@@ -1,4 +1,4 @@
-//! `mocap-process fuse --heading constraints|constraints-only`: the heading of hinge children (elbows,
+//! `mocap-process fuse --heading constraints|constraints-only`: the heading of hinge and hinge2 children (elbows,
 //! knees) from the joint constraint ([`crate::heading`]) instead of their magnetometers.
 //!
 //! For every hinge of the body whose parent sensor P and child sensor C are both raw-mode sensors of
@@ -35,7 +35,8 @@ use mocap_body::Body;
 use nalgebra::{UnitQuaternion, Vector3};
 use serde_json::{json, Value};
 
-use crate::heading::{HeadingSettings, HeadingState, HingeAxes, HingeHeading, HingeSample};
+use crate::heading::{HeadingSettings, HeadingState, HingeAxes, JointAxes, JointHeading, JointSample, TwoDofAxes};
+use mocap_body::JointKind;
 use crate::interp::slerp;
 use crate::raw_session::{io_err, FrameReader, SessionError, SpoolFile};
 use crate::session_fuse::QuatWriter;
@@ -265,7 +266,7 @@ pub(crate) fn hinge_pairs(body: &Body, raw: &[(String, String)]) -> Vec<(String,
         let has = |node: &str| {
             mocap_body::split_node_id(node).is_some_and(|(sou, _)| raw.iter().any(|(r, s)| r == rig && s == sou))
         };
-        for (c, _) in body.hinges() {
+        for (c, _) in body.constrained_joints() {
             let Some(p) = body.parent_index(c) else { continue };
             if has(&body.nodes()[c].id) && has(&body.nodes()[p].id) {
                 v.push((rig.clone(), p, c));
@@ -424,12 +425,18 @@ pub(crate) fn plan(
     let mut joints = Vec::new();
     for (rig, p, c) in &pairs {
         let (pn, cn) = (&body.nodes()[*p].id, &body.nodes()[*c].id);
-        let a = body.hinges().into_iter().find(|h| h.0 == *c).map(|h| h.1).expect("a hinge");
+        let kind = body.constrained_joints().into_iter().find(|h| h.0 == *c).map(|h| h.1).expect("a constrained joint");
+        // Hinge: one axis seen from both sides; hinge2: the parent's axis from P, the child's from C.
+        let (a_p, a_c) = match kind {
+            JointKind::Hinge { axis } => (axis, axis),
+            JointKind::Hinge2 { axes } => (axes[0], axes[1]),
+            JointKind::Ball => unreachable!("ball joints have no constraint"),
+        };
         let (pu, pk) = locate(units, rig, pn).expect("a raw parent");
         let (cu, ck) = locate(units, rig, cn).expect("a raw child");
         let h = rz(anchor_heading[rig]);
         let turn = |u: &UnitFiles, k: usize| plan.turn.get(&(rig.clone(), u.sou.clone(), k)).copied().unwrap_or_else(Rot::identity);
-        let mut axis = |u: &UnitFiles, k: usize, node: &str| -> Result<Option<[f64; 3]>, SessionError> {
+        let mut axis = |u: &UnitFiles, k: usize, node: &str, a: [f64; 3]| -> Result<Option<[f64; 3]>, SessionError> {
             let Some(q) = tpose_mean(u, k, t0_us, tpose, false)? else {
                 plan.warnings.push(format!(
                     "warning: --heading {}: {rig}/{node} has no orientation in the T-pose window {}:{} s: hinge {cn} not corrected",
@@ -443,8 +450,11 @@ pub(crate) fn plan(
             let j = q.inverse() * h * Vector3::from(a);
             Ok(Some([j.x, j.y, j.z]))
         };
-        let (Some(jp), Some(jc)) = (axis(pu, pk, pn)?, axis(cu, ck, cn)?) else { continue };
-        let axes = HingeAxes { parent: jp, child: jc };
+        let (Some(jp), Some(jc)) = (axis(pu, pk, pn, a_p)?, axis(cu, ck, cn, a_c)?) else { continue };
+        let axes: JointAxes = match kind {
+            JointKind::Hinge2 { .. } => TwoDofAxes { parent: jp, child: jc }.into(),
+            _ => HingeAxes { parent: jp, child: jc }.into(),
+        };
         match correct_pair(&settings, axes, pu, pk, cu, ck, t0_us, tmp, rig, cn)? {
             Ok((path, stats)) => {
                 plan.replace.insert((rig.clone(), cu.sou.clone(), ck), path);
@@ -454,10 +464,16 @@ pub(crate) fn plan(
                 } else {
                     plan.turn.remove(&(rig.clone(), cu.sou.clone(), ck));
                 }
-                let mut j = json!({
-                    "rig": rig, "node": cn, "parent": pn,
-                    "axis_body": a, "axis_parent_sensor": r3(jp), "axis_child_sensor": r3(jc),
-                });
+                let mut j = match kind {
+                    JointKind::Hinge2 { axes } => json!({
+                        "rig": rig, "node": cn, "parent": pn, "type": "hinge2", "constraint": "euler (qmt 2-DoF)",
+                        "axes_body": axes, "axis_parent_sensor": r3(jp), "axis_child_sensor": r3(jc),
+                    }),
+                    _ => json!({
+                        "rig": rig, "node": cn, "parent": pn, "type": "hinge", "constraint": settings.constraint.qmt_name(),
+                        "axis_body": a_p, "axis_parent_sensor": r3(jp), "axis_child_sensor": r3(jc),
+                    }),
+                };
                 let o = j.as_object_mut().expect("an object");
                 for (k, v) in stats.as_object().expect("an object") {
                     o.insert(k.clone(), v.clone());
@@ -465,7 +481,7 @@ pub(crate) fn plan(
                 joints.push(j);
             }
             Err(why) => {
-                plan.warnings.push(format!("warning: --heading {}: hinge {rig}/{cn}: {why}: not corrected", mode.name()));
+                plan.warnings.push(format!("warning: --heading {}: joint {rig}/{cn}: {why}: not corrected", mode.name()));
                 joints.push(json!({ "rig": rig, "node": cn, "parent": pn, "corrected": false, "why": why }));
             }
         }
@@ -480,7 +496,7 @@ pub(crate) fn plan(
 #[allow(clippy::too_many_arguments)]
 fn correct_pair(
     settings: &HeadingSettings,
-    axes: HingeAxes,
+    axes: JointAxes,
     pu: &UnitFiles,
     pk: usize,
     cu: &UnitFiles,
@@ -498,7 +514,7 @@ fn correct_pair(
     let (Some(p0), Some(c0)) = (bp.next, bc.next) else {
         return Ok(Err("no 6D orientation of both sensors".into()));
     };
-    let mut est = match HingeHeading::new(settings.clone(), axes, GRID_HZ) {
+    let mut est = match JointHeading::new(settings.clone(), axes, GRID_HZ) {
         Ok(e) => e,
         Err(e) => return Ok(Err(e.to_string())),
     };
@@ -507,7 +523,6 @@ fn correct_pair(
     let mut counts: BTreeMap<&'static str, u64> = BTreeMap::new();
     let mut ratings = (0.0, 0u64);
     let (mut grid, mut bridged) = (0u64, 0u64);
-    let (jp, jc) = (Vector3::from(axes.parent).normalize(), Vector3::from(axes.child).normalize());
     let window_samples = (settings.window_time * GRID_HZ) as u64;
     let mut residual = (0.0, 0u64);
     loop {
@@ -525,7 +540,7 @@ fn correct_pair(
         let (Some(qp), Some(qc)) = (slerp_pair(pa.1 .0, pb.1 .0, ps), slerp_pair(ca.1 .0, cb.1 .0, cs)) else {
             return Ok(Err(format!("a 6D orientation near t = {t:.3} s is not a unit quaternion")));
         };
-        let s = HingeSample {
+        let s = JointSample {
             t,
             gyr_parent: lerp3(pa.1 .1, pb.1 .1, ps),
             gyr_child: lerp3(ca.1 .1, cb.1 .1, cs),
@@ -533,11 +548,10 @@ fn correct_pair(
             q_child: to_wxyz(&qc),
         };
         if grid >= window_samples {
-            // The constraint's residual with the causal δ: the axis from both sides.
+            // The constraint's residual with the causal δ: a hinge's axis from both sides, or a
+            // hinge2's two axes' departure from perpendicular.
             let (d, _) = est.current();
-            let a = qp * jp;
-            let b = rz(d) * qc * jc;
-            let r = a.angle(&b).to_degrees();
+            let r = est.residual(&qp, &qc, d).to_degrees();
             if r.is_finite() {
                 residual.0 += r;
                 residual.1 += 1;
@@ -574,7 +588,11 @@ fn correct_pair(
     let residual_deg = (residual.1 > 0).then(|| residual.0 / residual.1 as f64);
     if let Some(r) = residual_deg.filter(|r| *r > MAX_RESIDUAL_DEG) {
         return Ok(Err(format!(
-            "the motion contradicts a hinge about the body's axis: the axis seen from the parent and from the child differ by {r:.1}° on average (over {MAX_RESIDUAL_DEG}°: a joint with more freedom, or a wrong axis); its heading is left to its own fusion"
+            "{}",
+            match axes {
+                JointAxes::Hinge(_) => format!("the motion contradicts a hinge about the body's axis: the axis seen from the parent and from the child differ by {r:.1}° on average (over {MAX_RESIDUAL_DEG}°: a joint with more freedom, or a wrong axis); its heading is left to its own fusion"),
+                JointAxes::TwoDof(_) => format!("the motion contradicts a hinge2 about the body's axes: the parent's and the child's axes are {r:.1}° from perpendicular on average (over {MAX_RESIDUAL_DEG}°: a joint with more freedom, or wrong axes); its heading is left to its own fusion"),
+            }
         )));
     }
 
