@@ -520,6 +520,8 @@ fn correct_pair(
     };
     let start = p0.0.max(c0.0);
     let (mut times, mut filt) = (Vec::new(), Vec::new());
+    // The first regular (full-window, rated) estimate's position in `filt`.
+    let mut first_regular: Option<usize> = None;
     let mut counts: BTreeMap<&'static str, u64> = BTreeMap::new();
     let mut ratings = (0.0, 0u64);
     let (mut grid, mut bridged) = (0u64, 0u64);
@@ -559,6 +561,9 @@ fn correct_pair(
         }
         match est.push(&s) {
             Ok(Some(e)) => {
+                if e.state == HeadingState::Regular && first_regular.is_none() {
+                    first_regular = Some(filt.len());
+                }
                 times.push(e.t);
                 filt.push(e.delta_filt);
                 let name = match e.state {
@@ -585,6 +590,17 @@ fn correct_pair(
     if let Some(i) = filt.iter().position(|d| !d.is_finite()) {
         return Ok(Err(format!("the estimate at t = {:.2} s is not finite", times[i])));
     }
+    // Offline, δ before the first regular estimate is that estimate's (held back to the start): the
+    // startup's estimates come from the T-pose and the first seconds, in which a joint's axis may be
+    // vertical (the elbows' flexion axis in the T-pose) and δ unobservable; `run --tpose` calibrates
+    // the mountings in that window, so a wrong δ there would stay in the child for the whole session.
+    let held_until = first_regular.map(|k| {
+        let d = filt[k];
+        for v in &mut filt[..k] {
+            *v = d;
+        }
+        times[k]
+    });
     let residual_deg = (residual.1 > 0).then(|| residual.0 / residual.1 as f64);
     if let Some(r) = residual_deg.filter(|r| *r > MAX_RESIDUAL_DEG) {
         return Ok(Err(format!(
@@ -629,6 +645,7 @@ fn correct_pair(
         "states": counts,
         "mean_rating": if ratings.1 > 0 { Some((ratings.0 / ratings.1 as f64 * 1e4).round() / 1e4) } else { None },
         "final_delta_deg": deg(last),
+        "delta_held_back_from_s": held_until.map(|t| (t * 1e3).round() / 1e3),
         "residual_mean_deg": residual_deg.map(|r| (r * 1e3).round() / 1e3),
         "frames_written": written,
     });
