@@ -236,10 +236,6 @@ fn compare_with_qmt(h: &Hinge, settings: &HeadingSettings, out: &std::path::Path
         if e.state.qmt_code() != r[5] as u8 {
             states_differ += 1;
         }
-        if std::env::var("DBG").is_ok() {
-            let tru = 30.0 - 40.0 * e.t / 60.0 - if e.t >= 20.0 { 15.0 } else { 0.0 };
-            println!("DBG {name} t {:.1} ours raw {:.2} filt {:.2} rating {:.3} | qmt raw {:.2} filt {:.2} rating {:.3} | true {tru:.2}", e.t, e.delta.to_degrees(), e.delta_filt.to_degrees(), e.rating, r[2].to_degrees(), r[3].to_degrees(), r[4]);
-        }
         if e.t >= window_end {
             max_filt = max_filt.max(wrapped_deg(e.delta_filt - r[3]).abs().to_degrees());
             max_raw = max_raw.max(wrapped_deg(e.delta - r[2]).abs().to_degrees());

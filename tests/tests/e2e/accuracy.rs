@@ -508,7 +508,7 @@ fn node_p95(e: &JointErrors, node: &str) -> f64 {
 /// against the simulator's truth from t = 12 s.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[allow(clippy::neg_cmp_op_on_partial_ord, reason = "`!(x <= bound)` fails on NaN too, on purpose")]
-async fn regression_issue23_magnets_on_forearm_and_shin_hinge_heading_from_the_joints() {
+async fn regression_issue23_magnets_on_forearm_and_shin_heading_from_the_joints() {
     let _one_at_a_time = crate::full_rate().await;
     let tmp = tempfile::tempdir().unwrap();
     // MOCAP_KEEP_TMP=1 keeps the sessions for a look (the path is printed).
@@ -584,25 +584,28 @@ async fn regression_issue23_magnets_on_forearm_and_shin_hinge_heading_from_the_j
             failures.push(format!("{name}: only {} joint samples", e.rotation.len()));
         }
     }
-    // The simulator's elbow is not a hinge: its forearm joint is Rz(45° ± 40°)·Ry(±15°) (flexion
-    // about the vertical and a ±15° second degree of freedom), so the 1-DoF constraint is violated
-    // by ~9.4° on average and `fuse` refuses to correct the elbows (warning, fused.heading.joints[].why);
-    // the knees (true hinges) are corrected with a residual of 0.2–0.3°.
-    if corrected != ["N3_1", "N4_1"] {
-        failures.push(format!("--heading constraints corrected {corrected:?}, not the two knees (the elbows are refused)"));
+    // The simulator's elbow is a 2-DoF joint, Rz(45° ± 40°)·Ry(±15°) (flexion about the vertical,
+    // then about the forearm's length): human12's elbows are hinge2 joints and corrected with the
+    // 2-DoF constraint (residual 0.1–0.2°), the knees (true hinges) with the hinge one (0.2–0.3°).
+    if corrected != ["N1_1", "N2_1", "N3_1", "N4_1"] {
+        failures.push(format!("--heading constraints corrected {corrected:?}, not the two elbows and the two knees"));
     }
-    // (b), the issue's targets: the knee ≤ 2.0° is held. The elbow ≤ 2.0° and the mean within 0.3°
-    // of the no-magnet chain are NOT met with `constraints` (elbow 9.2°, mean 1.21° vs 0.46°, measured):
-    // the elbow keeps its disturbed 9D heading, as a 2-DoF correction is not implemented. They are
-    // printed above, not asserted. What is held instead: with magnets, `constraints-only` (6D, no
-    // magnetometer anywhere) keeps the right elbow within 2.0° (1.28° measured over this 40 s run;
-    // 6D drift grows with time) and the mean within 0.6° of the no-magnet chain (0.92° measured).
+    // (b), the issue's targets, all held (measured over this 40 s run: mean 0.40° vs 0.46° without
+    // magnets, right elbow 0.41°, right knee 0.19°).
     let (mm, nm) = (mean(&m_con.rotation), mean(&n_mag.rotation));
-    println!("magnets + constraints: mean {mm:.2}° vs no magnet {nm:.2}° (issue target: + 0.3°; not asserted, see the comment)");
-    let v = node_mean(&m_con, "N3_1");
-    if !(v <= 2.0) {
-        failures.push(format!("magnets, constraints: N3_1 mean error {v:.2}° > 2.0°"));
+    println!("magnets + constraints: mean {mm:.2}° vs no magnet {nm:.2}° (issue target: + 0.3°)");
+    if !(mm <= nm + 0.3) {
+        failures.push(format!("magnets, constraints: mean joint error {mm:.2}° > no magnet {nm:.2}° + 0.3°"));
     }
+    for node in ["N1_1", "N3_1"] {
+        let v = node_mean(&m_con, node);
+        if !(v <= 2.0) {
+            failures.push(format!("magnets, constraints: {node} mean error {v:.2}° > 2.0°"));
+        }
+    }
+    // And with no magnetometer anywhere (`constraints-only`, 6D headings aligned in the T-pose):
+    // the right elbow within 2.0° (0.47° measured; 6D drift grows with time) and the mean within
+    // 0.6° of the no-magnet chain (0.69° measured).
     let v = node_mean(&m_only, "N1_1");
     if !(v <= 2.0) {
         failures.push(format!("magnets, constraints-only: N1_1 mean error {v:.2}° > 2.0°"));
