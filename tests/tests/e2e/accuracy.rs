@@ -580,7 +580,7 @@ async fn regression_issue23_magnets_on_forearm_and_shin_heading_from_the_joints(
 
     let mut failures = Vec::new();
     for (name, e) in rows {
-        if !(e.rotation.len() > 11 * 60 * 25) {
+        if e.rotation.len() <= 11 * 60 * 25 {
             failures.push(format!("{name}: only {} joint samples", e.rotation.len()));
         }
     }
