@@ -603,13 +603,10 @@ fn correct_pair(
     });
     let residual_deg = (residual.1 > 0).then(|| residual.0 / residual.1 as f64);
     if let Some(r) = residual_deg.filter(|r| *r > MAX_RESIDUAL_DEG) {
-        return Ok(Err(format!(
-            "{}",
-            match axes {
-                JointAxes::Hinge(_) => format!("the motion contradicts a hinge about the body's axis: the axis seen from the parent and from the child differ by {r:.1}° on average (over {MAX_RESIDUAL_DEG}°: a joint with more freedom, or a wrong axis); its heading is left to its own fusion"),
-                JointAxes::TwoDof(_) => format!("the motion contradicts a hinge2 about the body's axes: the parent's and the child's axes are {r:.1}° from perpendicular on average (over {MAX_RESIDUAL_DEG}°: a joint with more freedom, or wrong axes); its heading is left to its own fusion"),
-            }
-        )));
+        return Ok(Err(match axes {
+            JointAxes::Hinge(_) => format!("the motion contradicts a hinge about the body's axis: the axis seen from the parent and from the child differ by {r:.1}° on average (over {MAX_RESIDUAL_DEG}°: a joint with more freedom, or a wrong axis); its heading is left to its own fusion"),
+            JointAxes::TwoDof(_) => format!("the motion contradicts a hinge2 about the body's axes: the parent's and the child's axes are {r:.1}° from perpendicular on average (over {MAX_RESIDUAL_DEG}°: a joint with more freedom, or wrong axes); its heading is left to its own fusion"),
+        }));
     }
 
     // Pass 2: C's corrected orientation at each of its frames.
