@@ -20,11 +20,7 @@ fn synth(path: &Path, seconds: f64, fps: f64) {
         let t = k as f64 * 1000.0 / fps;
         for (i, node) in body.nodes().iter().enumerate() {
             let s = t / 1000.0 + i as f64;
-            let q = from_euler_zyx(EulerZyx {
-                yaw: 40.0 * (0.3 * s).sin(),
-                pitch: 20.0 * (0.7 * s).sin(),
-                roll: 30.0 * (0.5 * s).cos(),
-            });
+            let q = from_euler_zyx(EulerZyx { yaw: 40.0 * (0.3 * s).sin(), pitch: 20.0 * (0.7 * s).sin(), roll: 30.0 * (0.5 * s).cos() });
             let e = to_euler_zyx(&q);
             writeln!(
                 w,
@@ -50,21 +46,14 @@ fn median(mut v: Vec<Duration>) -> Duration {
 }
 
 fn main() {
-    let runs: usize = std::env::args()
-        .skip(1)
-        .find_map(|a| a.parse().ok())
-        .unwrap_or(5);
+    let runs: usize = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(5);
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("export-bench");
     std::fs::create_dir_all(&dir).unwrap();
     let csv = dir.join("hour.csv");
     let t = Instant::now();
     synth(&csv, 3600.0, 60.0);
     let size = std::fs::metadata(&csv).unwrap().len();
-    println!(
-        "input: 1 h at 60 fps, 12 nodes, {:.0} MB CSV (synthesised in {:.1} s)",
-        size as f64 / 1e6,
-        t.elapsed().as_secs_f64()
-    );
+    println!("input: 1 h at 60 fps, 12 nodes, {:.0} MB CSV (synthesised in {:.1} s)", size as f64 / 1e6, t.elapsed().as_secs_f64());
     let body = Body::table1();
     let mapping = Mapping::parse(mocap_export::demo::NATIVE_MAPPING, "demo", &body).unwrap();
     let thesis = Mapping::parse(mocap_export::demo::THESIS_MAPPING, "demo", &body).unwrap();
@@ -80,34 +69,17 @@ fn main() {
         read.push(t.elapsed());
         let out = dir.join("hour.bvh");
         let t = Instant::now();
-        bvh::write_bvh(
-            &body,
-            &m,
-            &bvh::BvhOptions::default(),
-            std::fs::File::create(&out).unwrap(),
-        )
-        .unwrap();
+        bvh::write_bvh(&body, &m, &bvh::BvhOptions::default(), std::fs::File::create(&out).unwrap()).unwrap();
         bvh_w.push(t.elapsed());
         bvh_size = std::fs::metadata(&out).unwrap().len();
         let out = dir.join("hour.py");
         let t = Instant::now();
-        blender::write_script(
-            &m,
-            &mapping,
-            &blender::BlenderOptions::default(),
-            std::fs::File::create(&out).unwrap(),
-        )
-        .unwrap();
+        blender::write_script(&m, &mapping, &blender::BlenderOptions::default(), std::fs::File::create(&out).unwrap()).unwrap();
         py_w.push(t.elapsed());
         py_size = std::fs::metadata(&out).unwrap().len();
         let t = Instant::now();
-        blender::write_script(
-            &m,
-            &thesis,
-            &blender::BlenderOptions::default(),
-            std::fs::File::create(dir.join("hour_thesis.py")).unwrap(),
-        )
-        .unwrap();
+        blender::write_script(&m, &thesis, &blender::BlenderOptions::default(), std::fs::File::create(dir.join("hour_thesis.py")).unwrap())
+            .unwrap();
         py_thesis.push(t.elapsed());
     }
     let (r, b, p, pt) = (median(read), median(bvh_w), median(py_w), median(py_thesis));
@@ -125,9 +97,5 @@ fn main() {
         py_size as f64 / 1e6,
         (r + p).as_secs_f64()
     );
-    println!(
-        "  write Blender script (thesis) {:7.3} s               read+write {:.3} s",
-        pt.as_secs_f64(),
-        (r + pt).as_secs_f64()
-    );
+    println!("  write Blender script (thesis) {:7.3} s               read+write {:.3} s", pt.as_secs_f64(), (r + pt).as_secs_f64());
 }

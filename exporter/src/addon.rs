@@ -8,34 +8,13 @@ use std::io::{self, Write};
 
 /// (path inside the zip, contents).
 pub const FILES: &[(&str, &str)] = &[
-    (
-        "mocap_live/__init__.py",
-        include_str!("../blender_addon/mocap_live/__init__.py"),
-    ),
-    (
-        "mocap_live/blender_manifest.toml",
-        include_str!("../blender_addon/mocap_live/blender_manifest.toml"),
-    ),
-    (
-        "mocap_live/open_mocap/__init__.py",
-        include_str!("../../python/open_mocap/__init__.py"),
-    ),
-    (
-        "mocap_live/open_mocap/wire.py",
-        include_str!("../../python/open_mocap/wire.py"),
-    ),
-    (
-        "mocap_live/rigmap.py",
-        include_str!("../blender_addon/mocap_live/rigmap.py"),
-    ),
-    (
-        "mocap_live/live.py",
-        include_str!("../blender_addon/mocap_live/live.py"),
-    ),
-    (
-        "mocap_live/demo_mapping.json",
-        include_str!("../demo/demo_mapping.json"),
-    ),
+    ("mocap_live/__init__.py", include_str!("../blender_addon/mocap_live/__init__.py")),
+    ("mocap_live/blender_manifest.toml", include_str!("../blender_addon/mocap_live/blender_manifest.toml")),
+    ("mocap_live/open_mocap/__init__.py", include_str!("../../python/open_mocap/__init__.py")),
+    ("mocap_live/open_mocap/wire.py", include_str!("../../python/open_mocap/wire.py")),
+    ("mocap_live/rigmap.py", include_str!("../blender_addon/mocap_live/rigmap.py")),
+    ("mocap_live/live.py", include_str!("../blender_addon/mocap_live/live.py")),
+    ("mocap_live/demo_mapping.json", include_str!("../demo/demo_mapping.json")),
 ];
 
 fn crc32(data: &[u8]) -> u32 {
@@ -43,11 +22,7 @@ fn crc32(data: &[u8]) -> u32 {
     for &b in data {
         c ^= b as u32;
         for _ in 0..8 {
-            c = if c & 1 != 0 {
-                (c >> 1) ^ 0xEDB8_8320
-            } else {
-                c >> 1
-            };
+            c = if c & 1 != 0 { (c >> 1) ^ 0xEDB8_8320 } else { c >> 1 };
         }
     }
     !c

@@ -34,13 +34,7 @@ pub struct BlenderOptions {
 
 impl Default for BlenderOptions {
     fn default() -> Self {
-        BlenderOptions {
-            fps: 60.0,
-            render: None,
-            render_frame: None,
-            armature: None,
-            source: String::new(),
-        }
+        BlenderOptions { fps: 60.0, render: None, render_frame: None, armature: None, source: String::new() }
     }
 }
 
@@ -49,11 +43,7 @@ pub enum BlenderError {
     #[error("--fps must be a positive number, got {0}")]
     Fps(f64),
     #[error("mapping entry {node} → {bone:?}: {what}")]
-    Data {
-        node: String,
-        bone: String,
-        what: String,
-    },
+    Data { node: String, bone: String, what: String },
     #[error("no mapped node has samples in the input (mapped: {0:?})")]
     Nothing(Vec<String>),
     #[error(transparent)]
@@ -80,16 +70,8 @@ pub fn base64(data: &[u8]) -> String {
         let n = (b[0] as u32) << 16 | (b[1] as u32) << 8 | b[2] as u32;
         out.push(A[(n >> 18) as usize & 63]);
         out.push(A[(n >> 12) as usize & 63]);
-        out.push(if ch.len() > 1 {
-            A[(n >> 6) as usize & 63]
-        } else {
-            b'='
-        });
-        out.push(if ch.len() > 2 {
-            A[n as usize & 63]
-        } else {
-            b'='
-        });
+        out.push(if ch.len() > 1 { A[(n >> 6) as usize & 63] } else { b'=' });
+        out.push(if ch.len() > 2 { A[n as usize & 63] } else { b'=' });
     }
     String::from_utf8(out).expect("ascii")
 }
@@ -108,19 +90,8 @@ pub fn continuous_zyx(e: &[EulerZyx]) -> Vec<EulerZyx> {
         };
         let mut best = c;
         let mut cost = f64::INFINITY;
-        for t in [
-            c,
-            EulerZyx {
-                yaw: c.yaw + 180.0,
-                pitch: 180.0 - c.pitch,
-                roll: c.roll + 180.0,
-            },
-        ] {
-            let t = EulerZyx {
-                yaw: near(t.yaw, p.yaw),
-                pitch: near(t.pitch, p.pitch),
-                roll: near(t.roll, p.roll),
-            };
+        for t in [c, EulerZyx { yaw: c.yaw + 180.0, pitch: 180.0 - c.pitch, roll: c.roll + 180.0 }] {
+            let t = EulerZyx { yaw: near(t.yaw, p.yaw), pitch: near(t.pitch, p.pitch), roll: near(t.roll, p.roll) };
             let d = (t.yaw - p.yaw).abs() + (t.pitch - p.pitch).abs() + (t.roll - p.roll).abs();
             if d < cost {
                 cost = d;
@@ -142,12 +113,7 @@ fn angle_of(e: &[EulerZyx], k: usize, a: Angle) -> f64 {
 }
 
 /// Writes the script.
-pub fn write_script<W: Write>(
-    motion: &Motion,
-    mapping: &Mapping,
-    opts: &BlenderOptions,
-    w: W,
-) -> Result<ScriptStats, BlenderError> {
+pub fn write_script<W: Write>(motion: &Motion, mapping: &Mapping, opts: &BlenderOptions, w: W) -> Result<ScriptStats, BlenderError> {
     if !(opts.fps.is_finite() && opts.fps > 0.0) {
         return Err(BlenderError::Fps(opts.fps));
     }
@@ -197,19 +163,11 @@ pub fn write_script<W: Write>(
                         bone: e.bone.clone(),
                         what: format!("reads node {} which has no samples in the input", c.node),
                     })?;
-                    if s.t_ms.len() != tr.t_ms.len()
-                        || s.t_ms
-                            .iter()
-                            .zip(&tr.t_ms)
-                            .any(|(a, b)| (a - b).abs() > 1e-6)
-                    {
+                    if s.t_ms.len() != tr.t_ms.len() || s.t_ms.iter().zip(&tr.t_ms).any(|(a, b)| (a - b).abs() > 1e-6) {
                         return Err(BlenderError::Data {
                             node: e.node.clone(),
                             bone: e.bone.clone(),
-                            what: format!(
-                                "reads node {} whose sample times differ from {}'s",
-                                c.node, e.node
-                            ),
+                            what: format!("reads node {} whose sample times differ from {}'s", c.node, e.node),
                         });
                     }
                     src.push(continuous_zyx(&s.euler));
@@ -233,9 +191,7 @@ pub fn write_script<W: Write>(
         tracks.push(meta);
     }
     if tracks.is_empty() {
-        return Err(BlenderError::Nothing(
-            mapping.entries.iter().map(|e| e.node.clone()).collect(),
-        ));
+        return Err(BlenderError::Nothing(mapping.entries.iter().map(|e| e.node.clone()).collect()));
     }
     // Tolerance: t_ms carries 3 decimals, so frame 1 at 60 fps reads back as 1.00002.
     let frame_start = (fmin + 1e-3).floor() as i64;
@@ -261,22 +217,12 @@ pub fn write_script<W: Write>(
         opts.source.replace('\n', " ")
     )?;
     writeln!(w, "# Run:  blender -b scene.blend --python THIS.py [-- --render OUT.png|OUT.mp4] [--save OUT.blend]")?;
-    writeln!(
-        w,
-        "#   or: python THIS.py scene.blend [--render OUT] [--save OUT.blend]   (bpy as a module)"
-    )?;
-    writeln!(
-        w,
-        "#   or: Blender's text editor, Run Script (keys the open scene)."
-    )?;
+    writeln!(w, "#   or: python THIS.py scene.blend [--render OUT] [--save OUT.blend]   (bpy as a module)")?;
+    writeln!(w, "#   or: Blender's text editor, Run Script (keys the open scene).")?;
     // A JSON string literal is also a valid Python string literal.
     let meta_text = serde_json::to_string(&meta).map_err(io::Error::other)?;
     writeln!(w, "import json")?;
-    writeln!(
-        w,
-        "MOCAP = json.loads({})",
-        serde_json::to_string(&meta_text).map_err(io::Error::other)?
-    )?;
+    writeln!(w, "MOCAP = json.loads({})", serde_json::to_string(&meta_text).map_err(io::Error::other)?)?;
     writeln!(w, "MOCAP_BLOBS = [")?;
     for b in &blobs {
         writeln!(w, "\"{}\",", base64(b))?;
@@ -284,13 +230,7 @@ pub fn write_script<W: Write>(
     writeln!(w, "]")?;
     w.write_all(SCRIPT_BODY.as_bytes())?;
     w.flush()?;
-    Ok(ScriptStats {
-        tracks: tracks.len(),
-        keys,
-        frame_start,
-        frame_end,
-        unmatched_nodes: unmatched,
-    })
+    Ok(ScriptStats { tracks: tracks.len(), keys, frame_start, frame_end, unmatched_nodes: unmatched })
 }
 
 #[cfg(test)]
@@ -301,25 +241,10 @@ mod tests {
     fn zyx_triples_are_made_continuous() {
         let e = |yaw, pitch, roll| EulerZyx { yaw, pitch, roll };
         // A yaw wrap and a gimbal flip (pitch through 90°: the principal triple jumps to yaw+180, roll+180).
-        let out = continuous_zyx(&[
-            e(179.0, 88.0, 0.0),
-            e(-179.0, 89.0, 0.0),
-            e(1.0, 89.0, 180.0),
-            e(1.0, 87.0, -180.0),
-        ]);
-        let want = [
-            e(179.0, 88.0, 0.0),
-            e(181.0, 89.0, 0.0),
-            e(181.0, 91.0, 0.0),
-            e(181.0, 93.0, 0.0),
-        ];
+        let out = continuous_zyx(&[e(179.0, 88.0, 0.0), e(-179.0, 89.0, 0.0), e(1.0, 89.0, 180.0), e(1.0, 87.0, -180.0)]);
+        let want = [e(179.0, 88.0, 0.0), e(181.0, 89.0, 0.0), e(181.0, 91.0, 0.0), e(181.0, 93.0, 0.0)];
         for (o, w) in out.iter().zip(want) {
-            assert!(
-                (o.yaw - w.yaw).abs() < 1e-9
-                    && (o.pitch - w.pitch).abs() < 1e-9
-                    && (o.roll - w.roll).abs() < 1e-9,
-                "{o:?} {w:?}"
-            );
+            assert!((o.yaw - w.yaw).abs() < 1e-9 && (o.pitch - w.pitch).abs() < 1e-9 && (o.roll - w.roll).abs() < 1e-9, "{o:?} {w:?}");
         }
     }
 

@@ -46,12 +46,7 @@ pub enum BvhError {
     #[error("input node {node:?} is not part of body {body:?}")]
     UnknownNode { node: String, body: String },
     #[error("input node {node:?} has parent {csv:?}, body {body:?} says {model:?}")]
-    Parent {
-        node: String,
-        csv: Option<String>,
-        body: String,
-        model: Option<String>,
-    },
+    Parent { node: String, csv: Option<String>, body: String, model: Option<String> },
     #[error("--fps must be a positive number, got {0}")]
     Fps(f64),
     #[error(transparent)]
@@ -106,33 +101,15 @@ pub fn grid(motion: &Motion, fps: Option<f64>) -> Result<Grid, BvhError> {
         };
         if matches {
             let frame_time = fps.map_or(step / 1000.0, |f| 1.0 / f);
-            return Ok(Grid {
-                t_ms: motion.tracks[0].t_ms.clone(),
-                frame_time,
-                resampled: false,
-            });
+            return Ok(Grid { t_ms: motion.tracks[0].t_ms.clone(), frame_time, resampled: false });
         }
     }
     let fps = fps.unwrap_or(DEFAULT_FPS);
-    let t0 = motion
-        .tracks
-        .iter()
-        .filter_map(|t| t.t_ms.first())
-        .copied()
-        .fold(f64::INFINITY, f64::min);
-    let t1 = motion
-        .tracks
-        .iter()
-        .filter_map(|t| t.t_ms.last())
-        .copied()
-        .fold(f64::NEG_INFINITY, f64::max);
+    let t0 = motion.tracks.iter().filter_map(|t| t.t_ms.first()).copied().fold(f64::INFINITY, f64::min);
+    let t1 = motion.tracks.iter().filter_map(|t| t.t_ms.last()).copied().fold(f64::NEG_INFINITY, f64::max);
     let dt = 1000.0 / fps;
     let n = ((t1 - t0) / dt + 1e-9).floor() as usize + 1;
-    Ok(Grid {
-        t_ms: (0..n).map(|k| t0 + k as f64 * dt).collect(),
-        frame_time: 1.0 / fps,
-        resampled: true,
-    })
+    Ok(Grid { t_ms: (0..n).map(|k| t0 + k as f64 * dt).collect(), frame_time: 1.0 / fps, resampled: true })
 }
 
 /// Shortest-path spherical interpolation.
@@ -216,9 +193,7 @@ pub fn zxy_unwrapped(m: &Matrix3<f64>, prev: Option<[f64; 3]>) -> [f64; 3] {
 
 /// `Rz(z)·Rx(x)·Ry(y)` (radians).
 pub fn from_zxy(a: [f64; 3]) -> Matrix3<f64> {
-    let r = |ax: &nalgebra::Unit<Vector3<f64>>, t: f64| {
-        *nalgebra::Rotation3::from_axis_angle(ax, t).matrix()
-    };
+    let r = |ax: &nalgebra::Unit<Vector3<f64>>, t: f64| *nalgebra::Rotation3::from_axis_angle(ax, t).matrix();
     r(&Vector3::z_axis(), a[0]) * r(&Vector3::x_axis(), a[1]) * r(&Vector3::y_axis(), a[2])
 }
 
@@ -243,17 +218,10 @@ pub fn forward_kinematics(body: &Body, rel: &[Rot]) -> (Vec<Vector3<f64>>, Vec<V
 }
 
 /// Per body node (body order), its rotation at every grid time.
-pub fn body_rotations(
-    body: &Body,
-    motion: &Motion,
-    grid: &Grid,
-) -> Result<Vec<Vec<Rot>>, BvhError> {
+pub fn body_rotations(body: &Body, motion: &Motion, grid: &Grid) -> Result<Vec<Vec<Rot>>, BvhError> {
     for tr in &motion.tracks {
         let Some(node) = body.node(&tr.node) else {
-            return Err(BvhError::UnknownNode {
-                node: tr.node.clone(),
-                body: body.name.clone(),
-            });
+            return Err(BvhError::UnknownNode { node: tr.node.clone(), body: body.name.clone() });
         };
         if node.parent != tr.parent {
             return Err(BvhError::Parent {
@@ -283,12 +251,7 @@ fn dfs(body: &Body, i: usize, out: &mut Vec<usize>) {
 }
 
 /// Writes a BVH file; returns the grid used.
-pub fn write_bvh<W: Write>(
-    body: &Body,
-    motion: &Motion,
-    opts: &BvhOptions,
-    w: W,
-) -> Result<Grid, BvhError> {
+pub fn write_bvh<W: Write>(body: &Body, motion: &Motion, opts: &BvhOptions, w: W) -> Result<Grid, BvhError> {
     let grid = grid(motion, opts.fps)?;
     let rots = body_rotations(body, motion, &grid)?;
     let mut w = io::BufWriter::with_capacity(1 << 20, w);
@@ -316,11 +279,7 @@ pub fn write_bvh<W: Write>(
         let kind = if depth == 0 { "ROOT" } else { "JOINT" };
         writeln!(w, "{ind}{kind} {}", name(i))?;
         writeln!(w, "{ind}{{")?;
-        let o = if depth == 0 {
-            Vector3::zeros()
-        } else {
-            cm * Vector3::from(n.offset)
-        };
+        let o = if depth == 0 { Vector3::zeros() } else { cm * Vector3::from(n.offset) };
         writeln!(w, "{ind}\tOFFSET {:.6} {:.6} {:.6}", o.x, o.y, o.z)?;
         writeln!(w, "{ind}\tCHANNELS 3 Zrotation Xrotation Yrotation")?;
         let kids = body.children(i);
@@ -351,13 +310,7 @@ pub fn write_bvh<W: Write>(
             prev[i] = Some(a);
             use std::fmt::Write as _;
             let sep = if k == 0 { "" } else { " " };
-            let _ = write!(
-                line,
-                "{sep}{:.6} {:.6} {:.6}",
-                a[0].to_degrees(),
-                a[1].to_degrees(),
-                a[2].to_degrees()
-            );
+            let _ = write!(line, "{sep}{:.6} {:.6} {:.6}", a[0].to_degrees(), a[1].to_degrees(), a[2].to_degrees());
         }
         line.push('\n');
         w.write_all(line.as_bytes())?;
@@ -373,21 +326,12 @@ mod tests {
     use mocap_body::rotation::{from_euler_zyx, EulerZyx};
 
     fn rot(y: f64, p: f64, r: f64) -> Rot {
-        from_euler_zyx(EulerZyx {
-            yaw: y,
-            pitch: p,
-            roll: r,
-        })
+        from_euler_zyx(EulerZyx { yaw: y, pitch: p, roll: r })
     }
 
     #[test]
     fn zxy_round_trips_and_unwraps() {
-        for (y, p, r) in [
-            (10.0, 20.0, 30.0),
-            (-170.0, 80.0, 5.0),
-            (90.0, -89.9, 179.0),
-            (0.0, 90.0, 45.0),
-        ] {
+        for (y, p, r) in [(10.0, 20.0, 30.0), (-170.0, 80.0, 5.0), (90.0, -89.9, 179.0), (0.0, 90.0, 45.0)] {
             let m = *rot(y, p, r).to_rotation_matrix().matrix();
             let a = zxy_unwrapped(&m, None);
             assert!((from_zxy(a) - m).abs().max() < 1e-9, "{y} {p} {r}");
@@ -401,10 +345,7 @@ mod tests {
         let prev = [0.0, 89f64.to_radians(), 0.0];
         let m = from_zxy([0.0, 89.5f64.to_radians(), 0.0]);
         let a = zxy_unwrapped(&m, Some(prev));
-        assert!(
-            a[0].abs() < 1e-9 && (a[1].to_degrees() - 89.5).abs() < 1e-9,
-            "{a:?}"
-        );
+        assert!(a[0].abs() < 1e-9 && (a[1].to_degrees() - 89.5).abs() < 1e-9, "{a:?}");
     }
 
     #[test]
@@ -428,14 +369,7 @@ mod tests {
                     parent: n.parent.clone(),
                     t_ms: times.to_vec(),
                     q: times.iter().map(|t| rot(t / 10.0, 0.0, 0.0)).collect(),
-                    euler: times
-                        .iter()
-                        .map(|t| EulerZyx {
-                            yaw: t / 10.0,
-                            pitch: 0.0,
-                            roll: 0.0,
-                        })
-                        .collect(),
+                    euler: times.iter().map(|t| EulerZyx { yaw: t / 10.0, pitch: 0.0, roll: 0.0 }).collect(),
                 })
                 .collect(),
         }
@@ -455,33 +389,17 @@ mod tests {
     fn writes_a_complete_file() {
         let body = Body::table1();
         let mut out = Vec::new();
-        write_bvh(
-            &body,
-            &motion(&[0.0, 10.0, 30.0, 40.0]),
-            &BvhOptions::default(),
-            &mut out,
-        )
-        .unwrap();
+        write_bvh(&body, &motion(&[0.0, 10.0, 30.0, 40.0]), &BvhOptions::default(), &mut out).unwrap();
         let s = String::from_utf8(out).unwrap();
-        assert!(
-            s.starts_with("HIERARCHY\nROOT pelvis\n{\n\tOFFSET 0.000000 0.000000 0.000000\n"),
-            "{s}"
-        );
+        assert!(s.starts_with("HIERARCHY\nROOT pelvis\n{\n\tOFFSET 0.000000 0.000000 0.000000\n"), "{s}");
         assert!(s.ends_with('\n'));
         assert_eq!(s.matches("End Site").count(), 5);
         assert!(s.contains("Frames: 3\nFrame Time: 0.0166666667\n"));
-        assert_eq!(
-            s.matches("CHANNELS 3 Zrotation Xrotation Yrotation")
-                .count(),
-            12
-        );
+        assert_eq!(s.matches("CHANNELS 3 Zrotation Xrotation Yrotation").count(), 12);
         let last = s.lines().last().unwrap();
         assert_eq!(last.split(' ').count(), 36);
         let mut out = Vec::new();
-        let opts = BvhOptions {
-            fps: None,
-            joint_names: JointNames::Nodes,
-        };
+        let opts = BvhOptions { fps: None, joint_names: JointNames::Nodes };
         write_bvh(&body, &motion(&[0.0, 10.0]), &opts, &mut out).unwrap();
         assert!(String::from_utf8(out).unwrap().contains("JOINT N1_1"));
     }
@@ -491,11 +409,7 @@ mod tests {
         let body = Body::table1();
         let (p, ends) = forward_kinematics(&body, &vec![Rot::identity(); 12]);
         let i = body.index_of("N1_1").unwrap();
-        assert!(
-            (p[i] - Vector3::new(0.0, -0.48, 0.47)).norm() < 1e-12,
-            "{}",
-            p[i]
-        );
+        assert!((p[i] - Vector3::new(0.0, -0.48, 0.47)).norm() < 1e-12, "{}", p[i]);
         assert!((ends[i] - Vector3::new(0.0, -0.75, 0.47)).norm() < 1e-12);
     }
 }

@@ -81,11 +81,8 @@ fn stamp(t_ms: f64) -> (u64, serde_json::Value) {
 
 /// Writes the MCAP.
 pub fn write_mcap<W: Write + Seek>(motion: &Motion, body: &Body, w: W) -> anyhow::Result<FoxgloveStats> {
-    let mut out = mcap::WriteOptions::new()
-        .compression(None)
-        .profile("")
-        .library(concat!("mocap-export ", env!("CARGO_PKG_VERSION")))
-        .create(w)?;
+    let mut out =
+        mcap::WriteOptions::new().compression(None).profile("").library(concat!("mocap-export ", env!("CARGO_PKG_VERSION"))).create(w)?;
     let schema = out.add_schema(SCHEMA_NAME, "jsonschema", schema().to_string().as_bytes())?;
     let channel = out.add_channel(schema, TOPIC, "json", &BTreeMap::new())?;
     let mut stats = FoxgloveStats::default();

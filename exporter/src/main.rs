@@ -9,11 +9,7 @@ use mocap_body::Body;
 use mocap_export::{addon, blender, bvh, demo, foxglove, mapping, passthrough, vmc, Mapping, Motion};
 
 #[derive(Parser)]
-#[command(
-    name = "mocap-export",
-    version,
-    about = "Export processed motion to Blender, BVH, CSV, JSON or Foxglove; send live poses as VMC"
-)]
+#[command(name = "mocap-export", version, about = "Export processed motion to Blender, BVH, CSV, JSON or Foxglove; send live poses as VMC")]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -171,17 +167,7 @@ fn create(path: &Path) -> Result<File> {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::Blender {
-            input,
-            mapping,
-            output,
-            fps,
-            render,
-            render_frame,
-            armature,
-            body,
-            bones,
-        } => {
+        Cmd::Blender { input, mapping, output, fps, render, render_frame, armature, body, bones } => {
             let body = load_body(&body)?;
             let map = load_mapping(&mapping, &body, &bones)?;
             let motion = Motion::load(&input)?;
@@ -194,11 +180,7 @@ fn run(cli: Cli) -> Result<()> {
             };
             let stats = blender::write_script(&motion, &map, &opts, create(&output)?)?;
             if !stats.unmatched_nodes.is_empty() {
-                eprintln!(
-                    "warning: mapped nodes without samples in {}: {:?}",
-                    input.display(),
-                    stats.unmatched_nodes
-                );
+                eprintln!("warning: mapped nodes without samples in {}: {:?}", input.display(), stats.unmatched_nodes);
             }
             eprintln!(
                 "{}: {} bones, {} keys, frames {}..{} at {fps} fps",
@@ -209,64 +191,36 @@ fn run(cli: Cli) -> Result<()> {
                 stats.frame_end
             );
         }
-        Cmd::Bvh {
-            input,
-            output,
-            fps,
-            body,
-            joint_names,
-        } => {
+        Cmd::Bvh { input, output, fps, body, joint_names } => {
             let body = load_body(&body)?;
             let motion = Motion::load(&input)?;
             let joint_names = match joint_names {
                 Names::Segments => bvh::JointNames::Segments,
                 Names::Nodes => bvh::JointNames::Nodes,
             };
-            let g = bvh::write_bvh(
-                &body,
-                &motion,
-                &bvh::BvhOptions { fps, joint_names },
-                create(&output)?,
-            )?;
+            let g = bvh::write_bvh(&body, &motion, &bvh::BvhOptions { fps, joint_names }, create(&output)?)?;
             eprintln!(
                 "{}: {} frames, frame time {:.10} s{}",
                 output.display(),
                 g.t_ms.len(),
                 g.frame_time,
-                if g.resampled {
-                    " (resampled by SLERP)"
-                } else {
-                    ""
-                }
+                if g.resampled { " (resampled by SLERP)" } else { "" }
             );
         }
-        Cmd::Csv { input, output, fps } => {
-            passthrough::write_csv(&Motion::load(&input)?, check_fps(fps)?, create(&output)?)?
-        }
-        Cmd::Json { input, output, fps } => {
-            passthrough::write_json(&Motion::load(&input)?, check_fps(fps)?, create(&output)?)?
-        }
-        Cmd::CheckMapping {
-            mapping,
-            body,
-            bones,
-        } => {
+        Cmd::Csv { input, output, fps } => passthrough::write_csv(&Motion::load(&input)?, check_fps(fps)?, create(&output)?)?,
+        Cmd::Json { input, output, fps } => passthrough::write_json(&Motion::load(&input)?, check_fps(fps)?, create(&output)?)?,
+        Cmd::CheckMapping { mapping, body, bones } => {
             let body = load_body(&body)?;
             let m = load_mapping(&mapping, &body, &bones)?;
             println!(
                 "{}: ok, {} format, {} entries",
                 mapping.display(),
-                if m.thesis {
-                    "thesis link-file"
-                } else {
-                    "native"
-                },
+                if m.thesis { "thesis link-file" } else { "native" },
                 m.entries.len()
             );
         }
         Cmd::DemoRig { output } => {
-            std::fs::create_dir_all(&output)
-                .with_context(|| format!("cannot create {}", output.display()))?;
+            std::fs::create_dir_all(&output).with_context(|| format!("cannot create {}", output.display()))?;
             for (name, text) in [
                 ("make_demo_rig.py", demo::RIG_SCRIPT),
                 ("demo_mapping.json", demo::NATIVE_MAPPING),
@@ -274,10 +228,13 @@ fn run(cli: Cli) -> Result<()> {
                 ("demo_bones.txt", &(demo::BONES.join("\n") + "\n")),
             ] {
                 let p = output.join(name);
-                std::fs::write(&p, text)
-                    .with_context(|| format!("cannot write {}", p.display()))?;
+                std::fs::write(&p, text).with_context(|| format!("cannot write {}", p.display()))?;
             }
-            eprintln!("wrote {}; build the rig with: blender -b --python {}/make_demo_rig.py -- demo_rig.blend", output.display(), output.display());
+            eprintln!(
+                "wrote {}; build the rig with: blender -b --python {}/make_demo_rig.py -- demo_rig.blend",
+                output.display(),
+                output.display()
+            );
         }
         Cmd::AddonZip { output } => addon::write_addon_zip(create(&output)?)?,
         Cmd::Vmc { rig, prefix, to, rate, body, zenoh } => {
@@ -285,9 +242,7 @@ fn run(cli: Cli) -> Result<()> {
             let rig = rig.unwrap_or_else(|| mocap_wire::keys::sanitize_chunk(&mocap_node::host_name()));
             mocap_wire::keys::check_chunk("--rig", &rig).map_err(anyhow::Error::msg)?;
             let prefix = prefix.unwrap_or_else(|| mocap_wire::keys::rig_prefix(&rig));
-            let to: std::net::SocketAddr = to
-                .parse()
-                .with_context(|| format!("--to {to}: want IP:PORT, e.g. 127.0.0.1:39539"))?;
+            let to: std::net::SocketAddr = to.parse().with_context(|| format!("--to {to}: want IP:PORT, e.g. 127.0.0.1:39539"))?;
             if !(rate.is_finite() && rate > 0.0 && rate <= 1000.0) {
                 bail!("--rate {rate}: must be a number of bundles per second in (0, 1000]");
             }
@@ -306,7 +261,10 @@ fn run(cli: Cli) -> Result<()> {
                 let c = r?;
                 tracing::info!(
                     "VMC stopped: {} frames received ({} refused), {} bundles sent, {} send errors",
-                    c.frames, c.undecodable, c.datagrams, c.send_errors
+                    c.frames,
+                    c.undecodable,
+                    c.datagrams,
+                    c.send_errors
                 );
                 anyhow::Ok(())
             })?;

@@ -18,18 +18,11 @@ pub const HEADER: &str = "t_ms,node,parent,qw,qx,qy,qz,yaw,pitch,roll";
 #[derive(Debug, thiserror::Error)]
 pub enum MotionError {
     #[error("{origin}: cannot read: {source}")]
-    Io {
-        origin: String,
-        source: std::io::Error,
-    },
+    Io { origin: String, source: std::io::Error },
     #[error("{origin}: line 1: header must be {HEADER:?}, found {found:?}")]
     Header { origin: String, found: String },
     #[error("{origin}: line {line}: {what}")]
-    Row {
-        origin: String,
-        line: usize,
-        what: String,
-    },
+    Row { origin: String, line: usize, what: String },
     #[error("{origin}: no samples")]
     Empty { origin: String },
 }
@@ -66,27 +59,18 @@ impl Motion {
     /// Reads a CSV file.
     pub fn load(path: &Path) -> Result<Motion, MotionError> {
         let origin = path.display().to_string();
-        let f = std::fs::File::open(path).map_err(|source| MotionError::Io {
-            origin: origin.clone(),
-            source,
-        })?;
+        let f = std::fs::File::open(path).map_err(|source| MotionError::Io { origin: origin.clone(), source })?;
         Motion::read(std::io::BufReader::with_capacity(1 << 20, f), &origin)
     }
 
     /// Parses CSV text from a reader; `origin` names it in errors.
     pub fn read<R: BufRead>(mut r: R, origin: &str) -> Result<Motion, MotionError> {
-        let io = |source| MotionError::Io {
-            origin: origin.into(),
-            source,
-        };
+        let io = |source| MotionError::Io { origin: origin.into(), source };
         let mut line = String::new();
         r.read_line(&mut line).map_err(io)?;
         let header = line.trim_end_matches(['\n', '\r']);
         if header != HEADER {
-            return Err(MotionError::Header {
-                origin: origin.into(),
-                found: header.into(),
-            });
+            return Err(MotionError::Header { origin: origin.into(), found: header.into() });
         }
         let mut motion = Motion::default();
         let mut index: HashMap<String, usize> = HashMap::new();
@@ -102,27 +86,15 @@ impl Motion {
             if text.is_empty() {
                 continue;
             }
-            let row = |what: String| MotionError::Row {
-                origin: origin.into(),
-                line: lineno,
-                what,
-            };
+            let row = |what: String| MotionError::Row { origin: origin.into(), line: lineno, what };
             let f: Vec<&str> = text.split(',').collect();
             if f.len() != 10 {
                 return Err(row(format!("expected 10 fields, found {}", f.len())));
             }
             let mut nums = [0.0f64; 8];
-            for (k, (slot, name)) in nums
-                .iter_mut()
-                .zip(["t_ms", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll"])
-                .enumerate()
-            {
+            for (k, (slot, name)) in nums.iter_mut().zip(["t_ms", "qw", "qx", "qy", "qz", "yaw", "pitch", "roll"]).enumerate() {
                 let s = if k == 0 { f[0] } else { f[k + 2] };
-                *slot = s
-                    .parse::<f64>()
-                    .ok()
-                    .filter(|v| v.is_finite())
-                    .ok_or_else(|| row(format!("{name}: bad number {s:?}")))?;
+                *slot = s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| row(format!("{name}: bad number {s:?}")))?;
             }
             let t = nums[0];
             if t < last_t {
@@ -133,49 +105,29 @@ impl Motion {
             if node.is_empty() {
                 return Err(row("empty node id".into()));
             }
-            let parent = if f[2].is_empty() {
-                None
-            } else {
-                Some(f[2].to_string())
-            };
-            let q = from_wxyz([nums[1], nums[2], nums[3], nums[4]])
-                .ok_or_else(|| row("quaternion is zero or not finite".into()))?;
+            let parent = if f[2].is_empty() { None } else { Some(f[2].to_string()) };
+            let q = from_wxyz([nums[1], nums[2], nums[3], nums[4]]).ok_or_else(|| row("quaternion is zero or not finite".into()))?;
             let i = match index.get(node) {
                 Some(&i) => i,
                 None => {
                     index.insert(node.to_string(), motion.tracks.len());
-                    motion.tracks.push(Track {
-                        node: node.into(),
-                        parent: parent.clone(),
-                        t_ms: vec![],
-                        q: vec![],
-                        euler: vec![],
-                    });
+                    motion.tracks.push(Track { node: node.into(), parent: parent.clone(), t_ms: vec![], q: vec![], euler: vec![] });
                     motion.tracks.len() - 1
                 }
             };
             let tr = &mut motion.tracks[i];
             if tr.parent != parent {
-                return Err(row(format!(
-                    "node {node}: parent {:?} differs from earlier rows' {:?}",
-                    parent, tr.parent
-                )));
+                return Err(row(format!("node {node}: parent {:?} differs from earlier rows' {:?}", parent, tr.parent)));
             }
             if tr.t_ms.last() == Some(&t) {
                 return Err(row(format!("node {node}: two samples at t_ms {t}")));
             }
             tr.t_ms.push(t);
             tr.q.push(q);
-            tr.euler.push(EulerZyx {
-                yaw: nums[5],
-                pitch: nums[6],
-                roll: nums[7],
-            });
+            tr.euler.push(EulerZyx { yaw: nums[5], pitch: nums[6], roll: nums[7] });
         }
         if motion.tracks.is_empty() {
-            return Err(MotionError::Empty {
-                origin: origin.into(),
-            });
+            return Err(MotionError::Empty { origin: origin.into() });
         }
         Ok(motion)
     }

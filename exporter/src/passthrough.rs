@@ -14,12 +14,8 @@ pub const CSV_HEADER: &str = "frame,t_ms,node,parent,qw,qx,qy,qz,yaw,pitch,roll"
 pub fn write_csv<W: Write>(motion: &Motion, fps: f64, w: W) -> io::Result<()> {
     let mut w = io::BufWriter::with_capacity(1 << 20, w);
     writeln!(w, "{CSV_HEADER}")?;
-    let mut rows: Vec<(f64, usize, usize)> = motion
-        .tracks
-        .iter()
-        .enumerate()
-        .flat_map(|(i, t)| t.t_ms.iter().enumerate().map(move |(k, &ts)| (ts, i, k)))
-        .collect();
+    let mut rows: Vec<(f64, usize, usize)> =
+        motion.tracks.iter().enumerate().flat_map(|(i, t)| t.t_ms.iter().enumerate().map(move |(k, &ts)| (ts, i, k))).collect();
     rows.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     for (t, i, k) in rows {
         let tr = &motion.tracks[i];
@@ -59,16 +55,8 @@ pub fn write_json<W: Write>(motion: &Motion, fps: f64, w: W) -> io::Result<()> {
             })
         })
         .collect();
-    let fmin = motion
-        .tracks
-        .iter()
-        .filter_map(|t| t.t_ms.first())
-        .fold(f64::INFINITY, |a, &b| a.min(b));
-    let fmax = motion
-        .tracks
-        .iter()
-        .filter_map(|t| t.t_ms.last())
-        .fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+    let fmin = motion.tracks.iter().filter_map(|t| t.t_ms.first()).fold(f64::INFINITY, |a, &b| a.min(b));
+    let fmax = motion.tracks.iter().filter_map(|t| t.t_ms.last()).fold(f64::NEG_INFINITY, |a, &b| a.max(b));
     let doc = serde_json::json!({
         "fps": fps,
         "frame_start": frame_number(fmin, fps).floor(),

@@ -140,7 +140,8 @@ impl BoneMap {
             }
         }
         anyhow::ensure!(by_bone.contains_key("Hips"), "body {:?}: no node on the pelvis/hips (the VMC root bone)", body.name);
-        let order: Vec<(&'static str, usize)> = nodes.iter().enumerate().filter_map(|(i, n)| unity_bone(&n.segment).map(|b| (b, i))).collect();
+        let order: Vec<(&'static str, usize)> =
+            nodes.iter().enumerate().filter_map(|(i, n)| unity_bone(&n.segment).map(|b| (b, i))).collect();
         let mut mapped: Vec<Mapped> = Vec::new();
         let mut fillers = Vec::new();
         for (b, i) in &order {
@@ -284,10 +285,7 @@ pub fn messages(pose: Option<&[VmcBone]>, t_s: f64) -> Vec<Vec<u8>> {
     let f = |v: f64| Arg::Float(v as f32);
     let mut out = Vec::new();
     if let Some(bones) = pose {
-        out.push(message(
-            "/VMC/Ext/Root/Pos",
-            &[Arg::Str("root".into()), f(0.0), f(0.0), f(0.0), f(0.0), f(0.0), f(0.0), f(1.0)],
-        ));
+        out.push(message("/VMC/Ext/Root/Pos", &[Arg::Str("root".into()), f(0.0), f(0.0), f(0.0), f(0.0), f(0.0), f(0.0), f(1.0)]));
         for (name, p, q) in bones {
             out.push(message(
                 "/VMC/Ext/Bone/Pos",
@@ -370,7 +368,11 @@ pub async fn run(config: VmcConfig, map: BoneMap, session: zenoh::Session, shutd
                 Err(e) => {
                     counts.send_errors += 1;
                     if last_warn.is_none_or(|t| t.elapsed() >= Duration::from_secs(5)) {
-                        tracing::warn!("VMC: sending to {}: {e} (is the receiver running? {} errors so far; still sending)", config.to, counts.send_errors);
+                        tracing::warn!(
+                            "VMC: sending to {}: {e} (is the receiver running? {} errors so far; still sending)",
+                            config.to,
+                            counts.send_errors
+                        );
                         last_warn = Some(Instant::now());
                     }
                 }

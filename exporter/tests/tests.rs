@@ -52,16 +52,8 @@ fn sandbox(cmd: &mut Command) -> &mut Command {
 
 fn imports(py: &Path, module: &str) -> bool {
     let mut c = Command::new("timeout");
-    c.arg("120")
-        .arg(py)
-        .arg("-c")
-        .arg(format!("import {module}"));
-    sandbox(&mut c)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false)
+    c.arg("120").arg(py).arg("-c").arg(format!("import {module}"));
+    sandbox(&mut c).stdout(Stdio::null()).stderr(Stdio::null()).status().map(|s| s.success()).unwrap_or(false)
 }
 
 /// The bpy interpreter, if any (checked once).
@@ -95,18 +87,8 @@ macro_rules! need_bpy {
 
 fn run(cmd: &mut Command) -> Output {
     let out = sandbox(cmd).output().expect("spawn");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    eprintln!(
-        "$ {cmd:?}\n{}",
-        text.lines()
-            .filter(|l| !l.starts_with("EGL Error"))
-            .collect::<Vec<_>>()
-            .join("\n")
-    );
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    eprintln!("$ {cmd:?}\n{}", text.lines().filter(|l| !l.starts_with("EGL Error")).collect::<Vec<_>>().join("\n"));
     out
 }
 
@@ -159,10 +141,7 @@ fn motion(k: usize, n: usize) -> BTreeMap<&'static str, Rot> {
     let e = |yaw: f64, pitch: f64, roll: f64| from_euler_zyx(EulerZyx { yaw, pitch, roll });
     BTreeMap::from([
         ("N0_0", e(170.0 + 20.0 * s, 5.0, 0.0)),
-        (
-            "N0_1",
-            e(10.0 * (std::f64::consts::TAU * s).sin(), 15.0 * s, 5.0),
-        ),
+        ("N0_1", e(10.0 * (std::f64::consts::TAU * s).sin(), 15.0 * s, 5.0)),
         ("N1_0", e(20.0 * s, 10.0, -40.0 - 30.0 * s)),
         ("N1_1", e(45.0 * s, 0.0, 0.0)),
         ("N2_0", e(-10.0, 0.0, 50.0 * s)),
@@ -195,13 +174,7 @@ fn fixture(dir: &Path, n: usize, fps: f64) -> Fixture {
             let e = to_euler_zyx(&r);
             let qs = [r.w, r.i, r.j, r.k].map(|v| format!("{v:.7}"));
             let ys = [e.yaw, e.pitch, e.roll].map(|v| format!("{v:.4}"));
-            csv += &format!(
-                "{t},{},{},{},{}\n",
-                node.id,
-                node.parent.as_deref().unwrap_or(""),
-                qs.join(","),
-                ys.join(",")
-            );
+            csv += &format!("{t},{},{},{},{}\n", node.id, node.parent.as_deref().unwrap_or(""), qs.join(","), ys.join(","));
             // The checks use the values as written (rounded), like the exporter reads them.
             let qv: Vec<f64> = qs.iter().map(|s| s.parse().unwrap()).collect();
             let yv: Vec<f64> = ys.iter().map(|s| s.parse().unwrap()).collect();
@@ -210,17 +183,10 @@ fn fixture(dir: &Path, n: usize, fps: f64) -> Fixture {
         }
         frames.push(json!({ "t_ms": t.parse::<f64>().unwrap(), "q": q, "ypr": ypr }));
     }
-    let parents: serde_json::Map<String, serde_json::Value> = body
-        .nodes()
-        .iter()
-        .map(|n| (n.id.clone(), json!(n.parent)))
-        .collect();
+    let parents: serde_json::Map<String, serde_json::Value> = body.nodes().iter().map(|n| (n.id.clone(), json!(n.parent))).collect();
     let order: Vec<&str> = body.nodes().iter().map(|n| n.id.as_str()).collect();
     let doc = json!({ "fps": fps, "parents": parents, "order": order, "frames": frames });
-    let f = Fixture {
-        csv: dir.join("motion.csv"),
-        json: dir.join("fixture.json"),
-    };
+    let f = Fixture { csv: dir.join("motion.csv"), json: dir.join("fixture.json") };
     std::fs::write(&f.csv, csv).unwrap();
     std::fs::write(&f.json, serde_json::to_string(&doc).unwrap()).unwrap();
     f
@@ -235,23 +201,10 @@ fn cli_bvh_csv_json() {
     let bvh = d.join("out.bvh");
     ok(&cli(&[&"bvh", &f.csv, &"-o", &bvh]));
     let text = std::fs::read_to_string(&bvh).unwrap();
-    assert!(
-        text.ends_with('\n') && text.contains("Frames: 31\nFrame Time: 0.0166666667\n"),
-        "{}",
-        &text[text.len() - 200..]
-    );
+    assert!(text.ends_with('\n') && text.contains("Frames: 31\nFrame Time: 0.0166666667\n"), "{}", &text[text.len() - 200..]);
     assert!(text.starts_with("HIERARCHY\nROOT pelvis\n{\n\tOFFSET 0.000000 0.000000 0.000000\n"));
     let bvh2 = d.join("nodes.bvh");
-    ok(&cli(&[
-        &"bvh",
-        &f.csv,
-        &"-o",
-        &bvh2,
-        &"--fps",
-        &"30",
-        &"--joint-names",
-        &"nodes",
-    ]));
+    ok(&cli(&[&"bvh", &f.csv, &"-o", &bvh2, &"--fps", &"30", &"--joint-names", &"nodes"]));
     let text = std::fs::read_to_string(&bvh2).unwrap();
     assert!(text.contains("ROOT N0_0") && text.contains("Frames: 16\nFrame Time: 0.0333333333\n"));
 
@@ -259,18 +212,11 @@ fn cli_bvh_csv_json() {
     ok(&cli(&[&"csv", &f.csv, &"-o", &csv, &"--fps", &"30"]));
     let text = std::fs::read_to_string(&csv).unwrap();
     let mut lines = text.lines();
-    assert_eq!(
-        lines.next(),
-        Some("frame,t_ms,node,parent,qw,qx,qy,qz,yaw,pitch,roll")
-    );
-    assert!(
-        lines.nth(12).unwrap().starts_with("0.500010,16.667,N0_0,,"),
-        "{text:.400}"
-    );
+    assert_eq!(lines.next(), Some("frame,t_ms,node,parent,qw,qx,qy,qz,yaw,pitch,roll"));
+    assert!(lines.nth(12).unwrap().starts_with("0.500010,16.667,N0_0,,"), "{text:.400}");
     let js = d.join("out.json");
     ok(&cli(&[&"json", &f.csv, &"-o", &js]));
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&js).unwrap()).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&js).unwrap()).unwrap();
     assert_eq!(v["nodes"][0]["frame"][30], json!(30.0));
     assert_eq!(v["frame_end"], json!(30.0));
 }
@@ -280,34 +226,20 @@ fn cli_mapping_errors_name_the_path() {
     let d = work("cli-map");
     let f = fixture(&d, 3, 60.0);
     let bad = d.join("bad.json");
-    std::fs::write(&bad, r#"{ "N1": { "MPU1": { "target": "mixamorig:RightArm", "X": "+yaw1", "Y": "~pitch1", "Z": "+roll1" } } }"#).unwrap();
-    let o = cli(&[
-        &"blender",
-        &f.csv,
-        &"--mapping",
-        &bad,
-        &"-o",
-        &d.join("a.py"),
-    ]);
+    std::fs::write(&bad, r#"{ "N1": { "MPU1": { "target": "mixamorig:RightArm", "X": "+yaw1", "Y": "~pitch1", "Z": "+roll1" } } }"#)
+        .unwrap();
+    let o = cli(&[&"blender", &f.csv, &"--mapping", &bad, &"-o", &d.join("a.py")]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.contains("bad.json: $.N1.MPU1.Y: \"~pitch1\": bad sign"),
-        "{err}"
-    );
-    std::fs::write(&bad, r#"{ "N1": { "MPU1": { "target": "mixamorig:RightElbow", "X": "+yaw1", "Y": "+pitch1", "Z": "+roll1" } } }"#).unwrap();
+    assert!(err.contains("bad.json: $.N1.MPU1.Y: \"~pitch1\": bad sign"), "{err}");
+    std::fs::write(&bad, r#"{ "N1": { "MPU1": { "target": "mixamorig:RightElbow", "X": "+yaw1", "Y": "+pitch1", "Z": "+roll1" } } }"#)
+        .unwrap();
     let o = cli(&[&"check-mapping", &bad, &"--demo-bones"]);
     assert!(
-        !o.status.success()
-            && String::from_utf8_lossy(&o.stderr)
-                .contains("unknown bones (not in the rig): [\"mixamorig:RightElbow\"]")
+        !o.status.success() && String::from_utf8_lossy(&o.stderr).contains("unknown bones (not in the rig): [\"mixamorig:RightElbow\"]")
     );
     for m in ["demo_mapping.json", "demo_mapping_thesis.json"] {
-        ok(&cli(&[
-            &"check-mapping",
-            &crate_dir().join("demo").join(m),
-            &"--demo-bones",
-        ]));
+        ok(&cli(&[&"check-mapping", &crate_dir().join("demo").join(m), &"--demo-bones"]));
     }
 }
 
@@ -317,22 +249,14 @@ fn addon_zip_has_one_top_level_folder() {
     let z = d.join("mocap_live.zip");
     ok(&cli(&[&"addon-zip", &"-o", &z]));
     // Listed by Python's zipfile (an independent reader).
-    let o = run(Command::new("python3").arg("-c").arg(
-        "import sys,zipfile; z=zipfile.ZipFile(sys.argv[1]); assert z.testzip() is None; print('\\n'.join(z.namelist()))",
-    ).arg(&z));
+    let o = run(Command::new("python3")
+        .arg("-c")
+        .arg("import sys,zipfile; z=zipfile.ZipFile(sys.argv[1]); assert z.testzip() is None; print('\\n'.join(z.namelist()))")
+        .arg(&z));
     ok(&o);
     let names = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        names.lines().all(|l| l.starts_with("mocap_live/")),
-        "{names}"
-    );
-    for f in [
-        "__init__.py",
-        "blender_manifest.toml",
-        "open_mocap/__init__.py",
-        "open_mocap/wire.py",
-        "demo_mapping.json",
-    ] {
+    assert!(names.lines().all(|l| l.starts_with("mocap_live/")), "{names}");
+    for f in ["__init__.py", "blender_manifest.toml", "open_mocap/__init__.py", "open_mocap/wire.py", "demo_mapping.json"] {
         assert!(names.contains(&format!("mocap_live/{f}")), "{f}");
     }
 }
@@ -380,67 +304,37 @@ fn bvh_import_matches_forward_kinematics() {
     let mut heads = Vec::new();
     let mut ends: BTreeMap<String, Vec<[f64; 3]>> = BTreeMap::new();
     for k in 0..n {
-        let rel: Vec<Rot> = body
-            .nodes()
-            .iter()
-            .map(|nd| motion.track(&nd.id).unwrap().q[k])
-            .collect();
+        let rel: Vec<Rot> = body.nodes().iter().map(|nd| motion.track(&nd.id).unwrap().q[k]).collect();
         let (p, e) = mocap_export::bvh::forward_kinematics(&body, &rel);
         heads.push(order.iter().map(|&i| to_blender(p[i])).collect::<Vec<_>>());
         for &i in &order {
             if body.children(i).is_empty() {
-                ends.entry(body.nodes()[i].segment.clone())
-                    .or_default()
-                    .push(to_blender(e[i]));
+                ends.entry(body.nodes()[i].segment.clone()).or_default().push(to_blender(e[i]));
             }
         }
     }
-    let names: Vec<&str> = order
-        .iter()
-        .map(|&i| body.nodes()[i].segment.as_str())
-        .collect();
+    let names: Vec<&str> = order.iter().map(|&i| body.nodes()[i].segment.as_str()).collect();
     let exp = d.join("expected.json");
-    std::fs::write(
-        &exp,
-        json!({ "names": names, "heads": heads, "ends": ends }).to_string(),
-    )
-    .unwrap();
+    std::fs::write(&exp, json!({ "names": names, "heads": heads, "ends": ends }).to_string()).unwrap();
     ok(&python(py, &py_dir().join("check_bvh.py"), &[&bvh, &exp]));
 }
 
 fn keyed_demo(test: &str, mapping: &str) {
     let py = match bpy() {
         Some(p) => p,
-        None => {
-            return eprintln!(
-                "SKIP {test}: no Python with bpy (set MOCAP_BPY_PYTHON or create .venv-bpy)"
-            )
-        }
+        None => return eprintln!("SKIP {test}: no Python with bpy (set MOCAP_BPY_PYTHON or create .venv-bpy)"),
     };
     let rig = demo_rig(py);
     let d = work(test);
     let f = fixture(&d, 121, 60.0);
     let map = crate_dir().join("demo").join(mapping);
     let script = d.join("anim.py");
-    ok(&cli(&[
-        &"blender",
-        &f.csv,
-        &"--mapping",
-        &map,
-        &"-o",
-        &script,
-        &"--demo-bones",
-    ]));
+    ok(&cli(&[&"blender", &f.csv, &"--mapping", &map, &"-o", &script, &"--demo-bones"]));
     let keyed = d.join("keyed.blend");
     let o = python(py, &script, &[&rig, &"--save", &keyed]);
     ok(&o);
-    assert!(String::from_utf8_lossy(&o.stdout)
-        .contains("mocap: keyed 12 bone(s) of 'DemoRig', 1452 keys, frames 0..120 at 60 fps"));
-    ok(&python(
-        py,
-        &py_dir().join("check_keys.py"),
-        &[&keyed, &f.json, &map],
-    ));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("mocap: keyed 12 bone(s) of 'DemoRig', 1452 keys, frames 0..120 at 60 fps"));
+    ok(&python(py, &py_dir().join("check_keys.py"), &[&keyed, &f.json, &map]));
 }
 
 /// Native mapping: keys equal the expected bone rotations; the yaw through 180° and the hip's pitch
@@ -464,25 +358,18 @@ fn script_lists_missing_bones() {
     let d = work("missing");
     let f = fixture(&d, 5, 60.0);
     let map = d.join("map.json");
-    std::fs::write(&map, r#"{ "format": "mocap-export-mapping/1", "nodes": {
-        "N0_0": { "bone": "mixamorig:Hips" }, "N1_0": { "bone": "mixamorig:RightUpperArm" }, "N5_1": { "bone": "Skull" } } }"#).unwrap();
-    let script = d.join("anim.py");
-    ok(&cli(&[
-        &"blender",
-        &f.csv,
-        &"--mapping",
+    std::fs::write(
         &map,
-        &"-o",
-        &script,
-    ]));
+        r#"{ "format": "mocap-export-mapping/1", "nodes": {
+        "N0_0": { "bone": "mixamorig:Hips" }, "N1_0": { "bone": "mixamorig:RightUpperArm" }, "N5_1": { "bone": "Skull" } } }"#,
+    )
+    .unwrap();
+    let script = d.join("anim.py");
+    ok(&cli(&[&"blender", &f.csv, &"--mapping", &map, &"-o", &script]));
     let o = python(py, &script, &[&rig]);
     ok(&o);
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.contains("lacks 2 mapped bone(s), not keyed: mixamorig:RightUpperArm, Skull")
-            && !err.contains("Traceback"),
-        "{err}"
-    );
+    assert!(err.contains("lacks 2 mapped bone(s), not keyed: mixamorig:RightUpperArm, Skull") && !err.contains("Traceback"), "{err}");
     let o = python(py, &script, &[&rig, &"--strict"]);
     assert_eq!(o.status.code(), Some(3));
     assert!(!String::from_utf8_lossy(&o.stderr).contains("Traceback"));
@@ -500,15 +387,8 @@ fn workbench_render_writes_a_png() {
     ok(&blender_script_with_render(&f.csv, &map, &script, &png));
     ok(&python(py, &script, &[&rig]));
     let b = std::fs::read(&png).expect("png written");
-    assert!(
-        b.len() > 5000 && b.starts_with(b"\x89PNG\r\n\x1a\n"),
-        "{} bytes",
-        b.len()
-    );
-    let (w, h) = (
-        u32::from_be_bytes(b[16..20].try_into().unwrap()),
-        u32::from_be_bytes(b[20..24].try_into().unwrap()),
-    );
+    assert!(b.len() > 5000 && b.starts_with(b"\x89PNG\r\n\x1a\n"), "{} bytes", b.len());
+    let (w, h) = (u32::from_be_bytes(b[16..20].try_into().unwrap()), u32::from_be_bytes(b[20..24].try_into().unwrap()));
     assert_eq!((w, h), (480, 600));
 }
 
@@ -526,14 +406,7 @@ type Lines = std::io::Lines<BufReader<std::process::ChildStdout>>;
 fn start_publisher(py: &Path, rig: &str, json: &Path, addons: &Path) -> (std::process::Child, Lines, String) {
     let endpoint = format!("tcp/127.0.0.1:{}", mocap_tests::unused_port());
     let mut publisher = sandbox(
-        Command::new("timeout")
-            .arg("120")
-            .arg(py)
-            .arg(py_dir().join("publisher.py"))
-            .arg(&endpoint)
-            .arg(rig)
-            .arg(json)
-            .arg(addons),
+        Command::new("timeout").arg("120").arg(py).arg(py_dir().join("publisher.py")).arg(&endpoint).arg(rig).arg(json).arg(addons),
     )
     .stdout(Stdio::piped())
     .spawn()
@@ -558,11 +431,7 @@ fn addon_receives_live_frames() {
     ok(&cli(&[&"addon-zip", &"-o", &z]));
     let addons = extract_addon(py, &z, &d);
     let (mut publisher, lines, endpoint) = start_publisher(py, "testrig", &f.json, &addons);
-    let o = python(
-        py,
-        &py_dir().join("addon_live.py"),
-        &[&addons, &rig, &endpoint, &"testrig", &f.json],
-    );
+    let o = python(py, &py_dir().join("addon_live.py"), &[&addons, &rig, &endpoint, &"testrig", &f.json]);
     let rest: Vec<String> = lines.map_while(Result::ok).collect();
     let status = publisher.wait().unwrap();
     eprintln!("publisher: {rest:?} {status:?}");
@@ -578,28 +447,19 @@ fn addon_zip_installs_as_addon_and_extension() {
     ok(&cli(&[&"addon-zip", &"-o", &z]));
     let o = python(py, &py_dir().join("install_addon.py"), &[&z]);
     ok(&o);
-    assert!(String::from_utf8_lossy(&o.stdout)
-        .contains("OK installed and enabled as: legacy add-on, extension"));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("OK installed and enabled as: legacy add-on, extension"));
 }
 
 // ---- the blender binary (e.g. Debian's 3.4), only when MOCAP_BLENDER names one ------------------
 
-fn blender_bin(
-    blend: Option<&Path>,
-    script: &Path,
-    args: &[&dyn AsRef<std::ffi::OsStr>],
-) -> Output {
+fn blender_bin(blend: Option<&Path>, script: &Path, args: &[&dyn AsRef<std::ffi::OsStr>]) -> Output {
     let exe = std::env::var_os("MOCAP_BLENDER").expect("MOCAP_BLENDER");
     let mut c = Command::new("timeout");
     c.arg("300").arg(exe).arg("-b");
     if let Some(b) = blend {
         c.arg(b);
     }
-    c.arg("--python-exit-code")
-        .arg("1")
-        .arg("--python")
-        .arg(script)
-        .arg("--");
+    c.arg("--python-exit-code").arg("1").arg("--python").arg(script).arg("--");
     for a in args {
         c.arg(a);
     }
@@ -627,19 +487,11 @@ fn blender_binary_script_render_and_addon() {
         let keyed = d.join("keyed.blend");
         ok(&blender_bin(Some(&rig), &script, &[&"--save", &keyed]));
         assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
-        ok(&blender_bin(
-            None,
-            &py_dir().join("check_keys.py"),
-            &[&keyed, &f.json, &map],
-        ));
+        ok(&blender_bin(None, &py_dir().join("check_keys.py"), &[&keyed, &f.json, &map]));
     }
     let z = d.join("mocap_live.zip");
     ok(&cli(&[&"addon-zip", &"-o", &z]));
-    ok(&blender_bin(
-        None,
-        &py_dir().join("install_addon.py"),
-        &[&z],
-    ));
+    ok(&blender_bin(None, &py_dir().join("install_addon.py"), &[&z]));
     // Live frames, if that Blender's Python can import zenoh.
     let probe = blender_bin(None, &py_dir().join("probe_zenoh.py"), &[]);
     if !probe.status.success() {
@@ -648,11 +500,7 @@ fn blender_binary_script_render_and_addon() {
     let addons = extract_addon(Path::new("python3"), &z, &d);
     let pub_py = bpy().cloned().unwrap_or_else(|| PathBuf::from("python3"));
     let (mut publisher, _lines, endpoint) = start_publisher(&pub_py, "binrig", &f.json, &addons);
-    let o = blender_bin(
-        None,
-        &py_dir().join("addon_live.py"),
-        &[&addons, &rig, &endpoint, &"binrig", &f.json],
-    );
+    let o = blender_bin(None, &py_dir().join("addon_live.py"), &[&addons, &rig, &endpoint, &"binrig", &f.json]);
     let _ = publisher.wait();
     ok(&o);
 }

@@ -13,26 +13,13 @@ pub fn firmware_dir() -> PathBuf {
 
 /// Whether `prog` runs (`prog --version`).
 pub fn have(prog: &str) -> bool {
-    Command::new(prog)
-        .arg("--version")
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false)
+    Command::new(prog).arg("--version").output().map(|o| o.status.success()).unwrap_or(false)
 }
 
 /// Runs `make -C firmware ARGS…`; panics with make's output on failure. Returns stdout.
 pub fn make(args: &[&str]) -> String {
-    let out = Command::new("make")
-        .arg("-C")
-        .arg(firmware_dir())
-        .args(args)
-        .output()
-        .expect("running make");
+    let out = Command::new("make").arg("-C").arg(firmware_dir()).args(args).output().expect("running make");
     let so = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        out.status.success(),
-        "make {args:?} failed:\n{so}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "make {args:?} failed:\n{so}\n{}", String::from_utf8_lossy(&out.stderr));
     so
 }

@@ -138,9 +138,7 @@ fn env_f64(name: &str, default: f64) -> f64 {
 }
 
 fn day_dir() -> PathBuf {
-    let d = std::env::var_os("MOCAP_DAY_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| std::env::temp_dir().join("mocap-process-day"));
+    let d = std::env::var_os("MOCAP_DAY_DIR").map(PathBuf::from).unwrap_or_else(|| std::env::temp_dir().join("mocap-process-day"));
     std::fs::create_dir_all(&d).expect("day dir");
     d
 }
@@ -308,8 +306,19 @@ fn broad_file(dir: &Path, hours: f64) -> PathBuf {
         writeln!(
             w,
             "{},{},{},{},{},{},{},{},{},{},{},{},{},1",
-            g(r.gyr[0]), g(r.gyr[1]), g(r.gyr[2]), g(r.acc[0]), g(r.acc[1]), g(r.acc[2]),
-            g(r.mag[0]), g(r.mag[1]), g(r.mag[2]), g(now.w), g(now.x), g(now.y), g(now.z)
+            g(r.gyr[0]),
+            g(r.gyr[1]),
+            g(r.gyr[2]),
+            g(r.acc[0]),
+            g(r.acc[1]),
+            g(r.acc[2]),
+            g(r.mag[0]),
+            g(r.mag[1]),
+            g(r.mag[2]),
+            g(now.w),
+            g(now.x),
+            g(now.y),
+            g(now.z)
         )
         .unwrap();
         prev = now;
@@ -326,7 +335,13 @@ fn bench_fuse_day() {
     let t = Instant::now();
     let csv = broad_file(&dir, hours);
     let bytes = std::fs::metadata(&csv).unwrap().len();
-    println!("input: {} — {} rows, {:.2} GB (ready in {:.0} s)", csv.display(), count_lines(&csv) - 1, bytes as f64 / 1e9, t.elapsed().as_secs_f64());
+    println!(
+        "input: {} — {} rows, {:.2} GB (ready in {:.0} s)",
+        csv.display(),
+        count_lines(&csv) - 1,
+        bytes as f64 / 1e9,
+        t.elapsed().as_secs_f64()
+    );
     let bin = env!("CARGO_BIN_EXE_mocap-process");
     let out = dir.join("fuse-out.csv");
     for filter in ["vqf-offline", "vqf"] {
@@ -356,9 +371,7 @@ fn hour_file(dir: &Path) -> PathBuf {
 }
 
 fn bench_run(runs: usize) {
-    let dir = std::env::var_os("MOCAP_BENCH_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| std::env::temp_dir().join("mocap-process-bench"));
+    let dir = std::env::var_os("MOCAP_BENCH_DIR").map(PathBuf::from).unwrap_or_else(|| std::env::temp_dir().join("mocap-process-bench"));
     std::fs::create_dir_all(&dir).expect("bench dir");
     let input = hour_file(&dir);
     let bytes = std::fs::metadata(&input).map(|m| m.len()).unwrap_or(0);
@@ -412,7 +425,8 @@ fn bench_run(runs: usize) {
 
     // The thesis-style Python baseline on the same file, now.
     let py = std::env::var("MOCAP_PYTHON").unwrap_or_else(|_| "python3".into());
-    let script = Path::new(&*std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into())).join("benches/baseline.py");
+    let script =
+        Path::new(&*std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into())).join("benches/baseline.py");
     let py_out = dir.join("out-python.csv");
     let mut ptimes = Vec::new();
     let mut pcpu = Vec::new();
@@ -507,12 +521,9 @@ fn smoothing() {
         for (_, noise, speed) in &scenarios {
             let mut e = 0.0;
             for seed in 1..=3 {
-                let s = Synth::new(
-                    Body::table1(),
-                    SynthConfig { noise_deg: *noise, speed: *speed, seed, seconds: 60.0, ..Default::default() },
-                );
-                let cfg =
-                    PipelineConfig { tpose: Some((0.5, 2.5)), smooth: spec.parse().unwrap(), ..Default::default() };
+                let s =
+                    Synth::new(Body::table1(), SynthConfig { noise_deg: *noise, speed: *speed, seed, seconds: 60.0, ..Default::default() });
+                let cfg = PipelineConfig { tpose: Some((0.5, 2.5)), smooth: spec.parse().unwrap(), ..Default::default() };
                 let (p, t0) = run_synth(&s, &cfg);
                 e += mean_error(&s, &p, t0, None) / 3.0;
             }
@@ -526,15 +537,10 @@ fn smoothing() {
 fn contrast() {
     let arms = ["N1_0", "N1_1", "N2_0", "N2_1"];
     for amp in [1.0, 1.4, 1.5, 2.0] {
-        let s = Synth::new(
-            Body::table1(),
-            SynthConfig { mounting_deg: 0.0, heading_deg: 0.0, amplitude: amp, seed: 7, ..Default::default() },
-        );
+        let s =
+            Synth::new(Body::table1(), SynthConfig { mounting_deg: 0.0, heading_deg: 0.0, amplitude: amp, seed: 7, ..Default::default() });
         let q = run_synth(&s, &PipelineConfig { smooth: "none".parse().unwrap(), ..Default::default() });
-        let e = run_synth(
-            &s,
-            &PipelineConfig { relative: RelativeMode::Euler, smooth: "none".parse().unwrap(), ..Default::default() },
-        );
+        let e = run_synth(&s, &PipelineConfig { relative: RelativeMode::Euler, smooth: "none".parse().unwrap(), ..Default::default() });
         println!(
             "amplitude ×{amp}: arm nodes mean error: euler {:.2}°, quat {:.2}°; all nodes: euler {:.2}°, quat {:.2}°",
             mean_error(&s, &e.0, e.1, Some(&arms)),

@@ -52,13 +52,19 @@ fn write_session(dir: &Path, sous: usize, hours: f64) -> u64 {
     let mut seqs = vec![0u64; sous];
     let mut n = 0u64;
     // The unit whose next frame is the earliest, as a recorder receives them.
-    while let Some(i) = (0..sous).filter(|&i| heads[i].is_some()).min_by(|&a, &b| {
-        heads[a].as_ref().unwrap().real_us.total_cmp(&heads[b].as_ref().unwrap().real_us)
-    }) {
+    while let Some(i) = (0..sous)
+        .filter(|&i| heads[i].is_some())
+        .min_by(|&a, &b| heads[a].as_ref().unwrap().real_us.total_cmp(&heads[b].as_ref().unwrap().real_us))
+    {
         let f = heads[i].take().unwrap();
         let s = raw_sample(&f, 7, seqs[i], t0 + i as u64 * 777, 1500);
         seqs[i] += 1;
-        let h = mcap::records::MessageHeader { channel_id: channels[i], sequence: s.seq as u32, log_time: s.t_us * 1000, publish_time: s.t_us * 1000 };
+        let h = mcap::records::MessageHeader {
+            channel_id: channels[i],
+            sequence: s.seq as u32,
+            log_time: s.t_us * 1000,
+            publish_time: s.t_us * 1000,
+        };
         w.write_to_known_channel(&h, &encode(&s)).unwrap();
         n += 1;
         heads[i] = gens[i].next();

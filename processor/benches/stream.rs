@@ -22,7 +22,15 @@ fn samples(n_per_sou: usize) -> Vec<SouSample> {
                 Some(Orientation::SouEuler { yaw: e.yaw, pitch: e.pitch, roll: e.roll })
             };
             let a = (k as f64 * 1.7 + s as f64 * 13.0) % 360.0;
-            v.push(SouSample { format: WIRE_VERSION, sou: format!("N{s}"), epoch: 1, seq: k as u64, t_us, device: None, nodes: [e(a), e(a + 20.0)] });
+            v.push(SouSample {
+                format: WIRE_VERSION,
+                sou: format!("N{s}"),
+                epoch: 1,
+                seq: k as u64,
+                t_us,
+                device: None,
+                nodes: [e(a), e(a + 20.0)],
+            });
         }
     }
     v
@@ -40,7 +48,12 @@ fn main() {
         let mut times = Vec::new();
         let mut frames = 0;
         for _ in 0..3 {
-            let settings = StreamSettings { rate, delay: mocap_process::stream::Delay::Fixed(60_000), tpose_leading_s: Some(2.0), smooth: smooth.clone() };
+            let settings = StreamSettings {
+                rate,
+                delay: mocap_process::stream::Delay::Fixed(60_000),
+                tpose_leading_s: Some(2.0),
+                smooth: smooth.clone(),
+            };
             let mut s = Streamer::new(Body::table1(), settings, 1);
             let t0 = Instant::now();
             frames = 0;

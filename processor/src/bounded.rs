@@ -40,8 +40,8 @@ use mocap_body::{Body, Rot};
 use nalgebra::{Quaternion, UnitQuaternion, Vector4};
 
 use crate::clean::{
-    admit, empty_error, excerpt, natural_cmp, read_lines, report_line, report_total, same, Admit, CleanError,
-    CleanOptions, DropReason, Dropped, LinePos, Verdict, MAX_SAMPLE_LINE,
+    admit, empty_error, excerpt, natural_cmp, read_lines, report_line, report_total, same, Admit, CleanError, CleanOptions, DropReason,
+    Dropped, LinePos, Verdict, MAX_SAMPLE_LINE,
 };
 use crate::interp::{slerp, Unwrapper};
 use crate::output::RowWriter;
@@ -379,13 +379,8 @@ pub fn scan(
     tracked.dedup();
     let first = scan_pass(path, origin, opts, tuning.chunk_bytes, &tracked, f64::NEG_INFINITY, DiffBase::Guess, None, None, progress)?;
     let len = first.len;
-    let earliest =
-        first.sous.iter().map(|s| s.first_admitted).filter(|t| !t.is_nan()).fold(f64::INFINITY, f64::min);
-    let cut = if opts.skip_seconds > 0.0 && earliest.is_finite() {
-        earliest + opts.skip_seconds * 1000.0
-    } else {
-        f64::NEG_INFINITY
-    };
+    let earliest = first.sous.iter().map(|s| s.first_admitted).filter(|t| !t.is_nan()).fold(f64::INFINITY, f64::min);
+    let cut = if opts.skip_seconds > 0.0 && earliest.is_finite() { earliest + opts.skip_seconds * 1000.0 } else { f64::NEG_INFINITY };
     let mut pass = if cut > f64::NEG_INFINITY {
         scan_pass(path, origin, opts, tuning.chunk_bytes, &tracked, cut, DiffBase::Guess, Some(len), None, &mut |_| {})?
     } else {
@@ -393,8 +388,7 @@ pub fn scan(
     };
     let t0 = pass.sous.iter().filter(|s| s.count > 0).map(|s| s.first_raw).fold(f64::INFINITY, f64::min);
     if !t0.is_finite() {
-        return Err(empty_error(origin, pass.lines, pass.drops.total, &pass.drops.counts(), pass.drops.first.as_ref())
-            .into());
+        return Err(empty_error(origin, pass.lines, pass.drops.total, &pass.drops.counts(), pass.drops.first.as_ref()).into());
     }
     if let Some(w) = report {
         // Only now, as the in-memory path prints its report only for a log it could clean.
@@ -444,8 +438,7 @@ fn make_summary(sous: &[SouStats], t0: f64) -> Summary {
         .iter()
         .map(|s| {
             let n = s.count - 1;
-            let (mean, min, max) =
-                if n == 0 { (f64::NAN, f64::NAN, f64::NAN) } else { (s.diff.sum / n as f64, s.diff.min, s.diff.max) };
+            let (mean, min, max) = if n == 0 { (f64::NAN, f64::NAN, f64::NAN) } else { (s.diff.sum / n as f64, s.diff.min, s.diff.max) };
             SouSummary { id: s.id.clone(), count: s.count, mean_dt_ms: mean, min_dt_ms: min, max_dt_ms: max }
         })
         .collect();
@@ -497,9 +490,7 @@ impl ChunkCache {
         self.entries.push((k, c.clone(), self.clock));
         while self.entries.len() > self.scan.tuning.cache_chunks {
             // The least recently used chunk no cursor holds.
-            let Some(i) = (0..self.entries.len())
-                .filter(|&i| Rc::strong_count(&self.entries[i].1) == 1)
-                .min_by_key(|&i| self.entries[i].2)
+            let Some(i) = (0..self.entries.len()).filter(|&i| Rc::strong_count(&self.entries[i].1) == 1).min_by_key(|&i| self.entries[i].2)
             else {
                 break;
             };
@@ -667,11 +658,7 @@ struct Bracket {
 }
 
 impl Bracket {
-    fn at(
-        &mut self,
-        x: f64,
-        pull: &mut dyn FnMut() -> Result<Option<Sample>, BoundedError>,
-    ) -> Result<Option<Rot>, BoundedError> {
+    fn at(&mut self, x: f64, pull: &mut dyn FnMut() -> Result<Option<Sample>, BoundedError>) -> Result<Option<Rot>, BoundedError> {
         if !self.primed {
             self.cur = pull()?;
             self.next = if self.cur.is_some() { pull()? } else { None };
@@ -704,9 +691,17 @@ impl Bracket {
 enum Parent {
     None,
     /// On the same SOU: the same line's other slot.
-    Same { p: usize, slot: usize },
+    Same {
+        p: usize,
+        slot: usize,
+    },
     /// On another SOU: a cursor of its own, SLERP-ed at the child's stamps.
-    Cross { p: usize, slot: usize, cursor: SouCursor, bracket: Bracket },
+    Cross {
+        p: usize,
+        slot: usize,
+        cursor: SouCursor,
+        bracket: Bracket,
+    },
 }
 
 /// Absolute → calibrated → relative, one sample at a time.
@@ -733,9 +728,8 @@ impl RelStage {
             Parent::Cross { p, slot, cursor, bracket } => {
                 let (p, slot) = (*p, *slot);
                 let cache = &mut cx.cache;
-                let mut pull = || -> Result<Option<Sample>, BoundedError> {
-                    Ok(cursor.next(cache)?.map(|(t, a)| (t, abs_rot(p, &a, slot, cal))))
-                };
+                let mut pull =
+                    || -> Result<Option<Sample>, BoundedError> { Ok(cursor.next(cache)?.map(|(t, a)| (t, abs_rot(p, &a, slot, cal)))) };
                 let Some(qp) = bracket.at(t, &mut pull)? else { return Err(cx.cache.changed()) };
                 relative(&qp, &q)
             }
@@ -785,16 +779,7 @@ impl Smooth {
             SmoothSpec::QuatGaussian { sigma } => {
                 let kernel = gaussian_kernel(*sigma);
                 let r = kernel.len() / 2;
-                Smooth::QuatGauss(QuatGauss {
-                    kernel,
-                    r,
-                    n,
-                    buf: VecDeque::new(),
-                    base: 0,
-                    received: 0,
-                    next_out: 0,
-                    prev: None,
-                })
+                Smooth::QuatGauss(QuatGauss { kernel, r, n, buf: VecDeque::new(), base: 0, received: 0, next_out: 0, prev: None })
             }
             SmoothSpec::Gaussian { x, y, z } => {
                 let kernels = [gaussian_kernel(*z), gaussian_kernel(*y), gaussian_kernel(*x)];
@@ -802,9 +787,7 @@ impl Smooth {
                 Smooth::EulerGauss(EulerGauss { kernels, r, n, buf: VecDeque::new(), base: 0, received: 0, next_out: 0 })
             }
             SmoothSpec::OneEuro { mincutoff, beta, dcutoff } => Smooth::OneEuro(OneEuroRot::new(*mincutoff, *beta, *dcutoff)),
-            SmoothSpec::Fft { .. } => {
-                return Err(BoundedError::Unsupported(format!("--smooth {spec} needs the whole series")))
-            }
+            SmoothSpec::Fft { .. } => return Err(BoundedError::Unsupported(format!("--smooth {spec} needs the whole series"))),
         })
     }
 
@@ -1037,16 +1020,7 @@ pub fn plan(scan: Scan, body: &Body, cfg: &PipelineConfig) -> Result<Plan, Bound
             Some((dt, k0, k1 as u64))
         }
     };
-    Ok(Plan {
-        scan,
-        body: body.clone(),
-        cfg: cfg.clone(),
-        calibration,
-        ignored_sous,
-        clock,
-        node_sou,
-        parsed: cache.parsed,
-    })
+    Ok(Plan { scan, body: body.clone(), cfg: cfg.clone(), calibration, ignored_sous, clock, node_sou, parsed: cache.parsed })
 }
 
 /// The T-pose calibration: per node, the mean sensor reading over the interval, then how far each
@@ -1115,12 +1089,9 @@ pub fn write(plan: Plan, w: &mut dyn Write, progress: &mut dyn Progress) -> Resu
         let parent = match body.parent_index(i) {
             None => Parent::None,
             Some(p) if node_sou[p].0 == k => Parent::Same { p, slot: body.nodes()[p].slot() },
-            Some(p) => Parent::Cross {
-                p,
-                slot: body.nodes()[p].slot(),
-                cursor: SouCursor::new(node_sou[p].0),
-                bracket: Bracket::default(),
-            },
+            Some(p) => {
+                Parent::Cross { p, slot: body.nodes()[p].slot(), cursor: SouCursor::new(node_sou[p].0), bracket: Bracket::default() }
+            }
         };
         pipes.push(NodePipe {
             rel: RelStage { i, slot: node.slot(), own: SouCursor::new(k), parent },
@@ -1131,8 +1102,7 @@ pub fn write(plan: Plan, w: &mut dyn Write, progress: &mut dyn Progress) -> Resu
         });
     }
     let mut cx = Cx { cache: ChunkCache::new(scan.clone())?, cal: calibration };
-    let names: Vec<(String, String)> =
-        body.nodes().iter().map(|n| (n.id.clone(), n.parent.clone().unwrap_or_default())).collect();
+    let names: Vec<(String, String)> = body.nodes().iter().map(|n| (n.id.clone(), n.parent.clone().unwrap_or_default())).collect();
     let werr = |source| BoundedError::Io { origin: "output".into(), source };
     let mut out = RowWriter::new(w, names);
     let mut heads: Vec<Option<Row>> = Vec::with_capacity(n);

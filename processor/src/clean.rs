@@ -135,13 +135,7 @@ pub(crate) fn report_total(origin: &str, lines: usize, samples: usize, dropped: 
 
 /// [`CleanError::Empty`] from the dropped lines' reasons in order of first appearance with their
 /// counts, and the first dropped line.
-pub(crate) fn empty_error(
-    origin: &str,
-    lines: usize,
-    dropped: usize,
-    counts: &[(String, usize)],
-    first: Option<&Dropped>,
-) -> CleanError {
+pub(crate) fn empty_error(origin: &str, lines: usize, dropped: usize, counts: &[(String, usize)], first: Option<&Dropped>) -> CleanError {
     let reasons = match first {
         None => "the input is empty".to_string(),
         Some(first) => {
@@ -623,14 +617,7 @@ impl<'a> Cleaner<'a> {
         if !opts.skip_seconds.is_finite() || opts.skip_seconds < 0.0 {
             return Err(CleanError::BadSkip(opts.skip_seconds));
         }
-        Ok(Cleaner {
-            origin,
-            opts,
-            sous: Vec::new(),
-            dropped: Vec::new(),
-            pos: LinePos::default(),
-            last_sou: usize::MAX,
-        })
+        Ok(Cleaner { origin, opts, sous: Vec::new(), dropped: Vec::new(), pos: LinePos::default(), last_sou: usize::MAX })
     }
 
     /// One input line without its `\n`; `complete` is false for a last line that has none.
@@ -743,9 +730,7 @@ mod tests {
     fn same_verdict(line: &[u8]) {
         let (f, g) = (fast(line), general(line));
         // Bit for bit, signs of zeros included.
-        let bits = |v: &Option<(f64, String, [f64; 6])>| {
-            v.as_ref().map(|(t, s, a)| (t.to_bits(), s.clone(), a.map(f64::to_bits)))
-        };
+        let bits = |v: &Option<(f64, String, [f64; 6])>| v.as_ref().map(|(t, s, a)| (t.to_bits(), s.clone(), a.map(f64::to_bits)));
         assert_eq!(bits(&f), bits(&g), "{:?}", String::from_utf8_lossy(line));
     }
 

@@ -24,12 +24,7 @@ pub fn error_budget(body: &Body, static_err: AxisError, dynamic_err: AxisError) 
         .map(|i| {
             let l = body.chain_length(i);
             let mul = |e: AxisError| e.map(|v| v * l as f64);
-            BudgetRow {
-                node: body.nodes()[i].id.clone(),
-                chain_length: l,
-                static_err: mul(static_err),
-                dynamic_err: mul(dynamic_err),
-            }
+            BudgetRow { node: body.nodes()[i].id.clone(), chain_length: l, static_err: mul(static_err), dynamic_err: mul(dynamic_err) }
         })
         .collect()
 }

@@ -8,8 +8,7 @@
 use std::path::Path;
 
 use mocap_fusion::{
-    fuse_file_with_stats, fuse_vqf, offline_vqf_fixed, read_imu_csv, FuseError, FuseOptions, VqfError, VqfOptions,
-    VqfStats,
+    fuse_file_with_stats, fuse_vqf, offline_vqf_fixed, read_imu_csv, FuseError, FuseOptions, VqfError, VqfOptions, VqfStats,
 };
 
 /// Which filter `fuse` runs.
@@ -142,13 +141,7 @@ pub fn fuse_csv(path: &Path, o: &FuseCsvOptions) -> Result<FuseCsvResult, FuseCm
                 Ok(FuseCsvResult { quats: r.quat, summary: Some(summary) })
             } else {
                 let r = offline_vqf_fixed(&log.gyr, &log.acc, mag, &opts)?;
-                let summary = vqf_summary(
-                    &format!("offline VQF {dims}"),
-                    r.quat.len(),
-                    &r.stats,
-                    &r.rest,
-                    r.bias.last().copied(),
-                );
+                let summary = vqf_summary(&format!("offline VQF {dims}"), r.quat.len(), &r.stats, &r.rest, r.bias.last().copied());
                 Ok(FuseCsvResult { quats: r.quat, summary: Some(summary) })
             }
         }

@@ -863,7 +863,11 @@ pub struct HingeCorrection {
 
 /// The offline correction of a whole recording of a hinge or a 2-DoF joint (drives
 /// [`JointHeading`], then interpolates).
-pub fn correct_hinge(settings: &HeadingSettings, axes: impl Into<JointAxes>, input: HingeInputs<'_>) -> Result<HingeCorrection, HeadingError> {
+pub fn correct_hinge(
+    settings: &HeadingSettings,
+    axes: impl Into<JointAxes>,
+    input: HingeInputs<'_>,
+) -> Result<HingeCorrection, HeadingError> {
     let n = input.t.len();
     for (name, len) in [
         ("gyr_parent", input.gyr_parent.len()),
@@ -1018,7 +1022,13 @@ mod tests {
         assert!(HingeHeading::new(s, axes, 100.0).unwrap_err().to_string().contains("tau_delta"));
 
         let mut h = HingeHeading::new(HeadingSettings::default(), axes, 100.0).unwrap();
-        let good = HingeSample { t: 0.0, gyr_parent: [0.0; 3], gyr_child: [0.0; 3], q_parent: [1.0, 0.0, 0.0, 0.0], q_child: [1.0, 0.0, 0.0, 0.0] };
+        let good = HingeSample {
+            t: 0.0,
+            gyr_parent: [0.0; 3],
+            gyr_child: [0.0; 3],
+            q_parent: [1.0, 0.0, 0.0, 0.0],
+            q_child: [1.0, 0.0, 0.0, 0.0],
+        };
         let e = h.push(&HingeSample { q_child: [0.0; 4], ..good }).unwrap_err();
         assert!(e.to_string().contains("sample 0: child orientation"), "{e}");
         let e = h.push(&HingeSample { gyr_parent: [f64::NAN, 0.0, 0.0], ..good }).unwrap_err();
@@ -1037,7 +1047,11 @@ mod tests {
         let g = vec![[0.0; 3]; n];
         let q = vec![[1.0, 0.0, 0.0, 0.0]; n];
         let run = |t: &[f64], q_child: &[[f64; 4]]| {
-            correct_hinge(&HeadingSettings::default(), axes, HingeInputs { t, gyr_parent: &g[..t.len()], gyr_child: &g[..t.len()], q_parent: &q[..t.len()], q_child })
+            correct_hinge(
+                &HeadingSettings::default(),
+                axes,
+                HingeInputs { t, gyr_parent: &g[..t.len()], gyr_child: &g[..t.len()], q_parent: &q[..t.len()], q_child },
+            )
         };
         let ok = run(&t, &q).unwrap();
         assert_eq!(ok.delta_filt.len(), n);

@@ -260,10 +260,8 @@ struct PipeArgs {
 }
 
 fn parse_triple(s: &str) -> Result<[f64; 3], String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|x| x.trim().parse::<f64>().map_err(|_| format!("{x:?} is not a number")))
-        .collect::<Result<_, _>>()?;
+    let v: Vec<f64> =
+        s.split(',').map(|x| x.trim().parse::<f64>().map_err(|_| format!("{x:?} is not a number"))).collect::<Result<_, _>>()?;
     match v.as_slice() {
         [a, b, c] if v.iter().all(|x| x.is_finite() && *x >= 0.0) => Ok([*a, *b, *c]),
         _ => Err(format!("{s:?}: want three finite numbers ≥ 0, PITCH,ROLL,YAW")),
@@ -422,9 +420,7 @@ fn config(p: &PipeArgs, keep_raw: bool) -> PipelineConfig {
         RelArg::Euler => RelativeMode::Euler,
     };
     let smooth = p.smooth.clone().unwrap_or_else(|| match (relative, SmoothSpec::default_spec()) {
-        (RelativeMode::Euler, SmoothSpec::QuatGaussian { sigma }) => {
-            SmoothSpec::Gaussian { x: sigma, y: sigma, z: sigma }
-        }
+        (RelativeMode::Euler, SmoothSpec::QuatGaussian { sigma }) => SmoothSpec::Gaussian { x: sigma, y: sigma, z: sigma },
         (_, s) => s,
     });
     PipelineConfig { relative, tpose: p.tpose, smooth, rate: p.rate, keep_raw }
@@ -477,9 +473,8 @@ fn run(cli: Cli) -> Result<()> {
                 let mut w = stdout.lock();
                 output::write_csv(&p, &mut w, &mut tick).context("writing stdout")?;
             } else {
-                let mut f = std::io::BufWriter::new(
-                    std::fs::File::create(&out).with_context(|| format!("{}: cannot create", out.display()))?,
-                );
+                let mut f =
+                    std::io::BufWriter::new(std::fs::File::create(&out).with_context(|| format!("{}: cannot create", out.display()))?);
                 output::write_csv(&p, &mut f, &mut tick).with_context(|| format!("{}: cannot write", out.display()))?;
                 f.flush()?;
             }
@@ -499,12 +494,7 @@ fn run(cli: Cli) -> Result<()> {
                 },
             };
             let smooth = mocap_process::stream::LiveSmooth::from_spec(&smooth).map_err(anyhow::Error::msg)?;
-            let settings = mocap_process::stream::StreamSettings {
-                rate,
-                delay,
-                tpose_leading_s: tpose_seconds,
-                smooth,
-            };
+            let settings = mocap_process::stream::StreamSettings { rate, delay, tpose_leading_s: tpose_seconds, smooth };
             let epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0);
             let streamer = mocap_process::stream::Streamer::new(b, settings, epoch);
             let config = mocap_process::live::LiveConfig {
@@ -573,8 +563,7 @@ fn run(cli: Cli) -> Result<()> {
             let p = process(&c, &b, &cfg, &mut bar)?;
             bar.finish();
             warn_ignored(&p.ignored_sous, &c.origin);
-            let files =
-                plot::plot_all(&c, &p, &dir).with_context(|| format!("{}: cannot write plots", dir.display()))?;
+            let files = plot::plot_all(&c, &p, &dir).with_context(|| format!("{}: cannot write plots", dir.display()))?;
             eprintln!("mocap-process: wrote {} SVG files and index.html to {}", files, dir.display());
         }
     }
@@ -611,12 +600,22 @@ fn fuse_session(
     let calibration = match calibration {
         Some(p) => {
             let text = std::fs::read_to_string(&p).with_context(|| format!("--calibration {}", p.display()))?;
-            let c = mocap_wire::calibration::Calibration::parse(&text).map_err(|e| anyhow::anyhow!("--calibration {}: {e}", p.display()))?;
+            let c =
+                mocap_wire::calibration::Calibration::parse(&text).map_err(|e| anyhow::anyhow!("--calibration {}: {e}", p.display()))?;
             Some((p, c))
         }
         None => None,
     };
-    let opts = mocap_process::session_fuse::SessionFuseOptions { filter, beta, xio, imu, calibration, heading: h.mode, tpose: h.tpose, body: h.body };
+    let opts = mocap_process::session_fuse::SessionFuseOptions {
+        filter,
+        beta,
+        xio,
+        imu,
+        calibration,
+        heading: h.mode,
+        tpose: h.tpose,
+        body: h.body,
+    };
     let r = mocap_process::session_fuse::fuse_session(input, out, &opts)?;
     for l in r.summary() {
         eprintln!("mocap-process: {l}");

@@ -14,8 +14,7 @@ use crate::pipeline::Processed;
 pub const HEADER: &str = "t_ms,node,parent,qw,qx,qy,qz,yaw,pitch,roll";
 
 /// "00" "01" … "99".
-const DIGITS2: &[u8; 200] =
-    b"0001020304050607080910111213141516171819202122232425262728293031323334353637383940414243444546474849\
+const DIGITS2: &[u8; 200] = b"0001020304050607080910111213141516171819202122232425262728293031323334353637383940414243444546474849\
 5051525354555657585960616263646566676869707172737475767778798081828384858687888990919293949596979899";
 
 const POW: [f64; 10] = [1.0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9];
@@ -216,11 +215,8 @@ fn time_text(t: f64) -> Padded {
 /// `None` (nothing written) if a value or name needs the general path.
 #[inline(always)]
 fn put_row(b: &mut [u8], n: usize, t: &Padded, names: &(Padded, Padded), q: [f64; 4], e: [f64; 3]) -> Option<usize> {
-    let fast = t.1 <= 32
-        && names.0 .1 <= 32
-        && names.1 .1 <= 32
-        && q.iter().all(|&v| fast_ok::<7>(v))
-        && e.iter().all(|&v| fast_ok::<4>(v));
+    let fast =
+        t.1 <= 32 && names.0 .1 <= 32 && names.1 .1 <= 32 && q.iter().all(|&v| fast_ok::<7>(v)) && e.iter().all(|&v| fast_ok::<4>(v));
     if !fast || n + ROW_ROOM > b.len() {
         return None;
     }
@@ -469,10 +465,7 @@ mod tests {
                 format!("{}@{}", f[1], f[0])
             })
             .collect();
-        assert_eq!(
-            order,
-            ["A0_0@0.000", "B0_0@0.000", "A0_1@0.000", "B0_0@5.000", "A0_0@10.000", "B0_0@10.000", "A0_1@10.000"]
-        );
+        assert_eq!(order, ["A0_0@0.000", "B0_0@0.000", "A0_1@0.000", "B0_0@5.000", "A0_0@10.000", "B0_0@10.000", "A0_1@10.000"]);
     }
 
     #[test]
@@ -488,10 +481,7 @@ mod tests {
                 let (a, b): (f64, f64) = (want.parse().unwrap(), got.parse().unwrap());
                 assert!((a - b).abs() <= 1.5 * 10f64.powi(-(d as i32)), "{v} {d}: {want} vs {got}");
                 assert_eq!(got.split('.').nth(1).map(str::len), Some(d as usize), "{got}");
-                assert!(
-                    !(got.starts_with('-') && got[1..].bytes().all(|b| b == b'0' || b == b'.')),
-                    "negative zero {got}"
-                );
+                assert!(!(got.starts_with('-') && got[1..].bytes().all(|b| b == b'0' || b == b'.')), "negative zero {got}");
             }
         }
     }
@@ -531,9 +521,33 @@ mod tests {
             both(v);
         }
         for v in [
-            0.0, -0.0, 1.0, -1.0, 0.99999995, -0.99999995, 9.99999995, -9.9999999, 10.0, 9999.9999, 9999.99995,
-            -9999.99995, 99999.999, 99999.9995, 100000.0, 99_999_999.4, 99_999_999.999_6, 1e8, -1e8, 123.00005, 5e-8,
-            -5e-8, 8.99e8, 8.99e11, 8.99e14, 3_599_999.999_5, 3_600_000.0,
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            0.99999995,
+            -0.99999995,
+            9.99999995,
+            -9.9999999,
+            10.0,
+            9999.9999,
+            9999.99995,
+            -9999.99995,
+            99999.999,
+            99999.9995,
+            100000.0,
+            99_999_999.4,
+            99_999_999.999_6,
+            1e8,
+            -1e8,
+            123.00005,
+            5e-8,
+            -5e-8,
+            8.99e8,
+            8.99e11,
+            8.99e14,
+            3_599_999.999_5,
+            3_600_000.0,
         ] {
             both(v);
         }

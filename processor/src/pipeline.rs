@@ -35,13 +35,7 @@ pub struct PipelineConfig {
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        PipelineConfig {
-            relative: RelativeMode::Quat,
-            tpose: None,
-            smooth: SmoothSpec::default_spec(),
-            rate: None,
-            keep_raw: false,
-        }
+        PipelineConfig { relative: RelativeMode::Quat, tpose: None, smooth: SmoothSpec::default_spec(), rate: None, keep_raw: false }
     }
 }
 
@@ -210,9 +204,7 @@ fn smooth_euler(e: &[[f64; 3]], spec: &SmoothSpec, planner: &mut RealFftPlanner<
             // yaw is about z, pitch about y, roll about x.
             [gaussian_angles(&axis(0), *z), gaussian_angles(&axis(1), *y), gaussian_angles(&axis(2), *x)]
         }
-        SmoothSpec::Fft { threshold, keep } => {
-            std::array::from_fn(|k| fft_angles(&axis(k), *threshold, *keep, planner))
-        }
+        SmoothSpec::Fft { threshold, keep } => std::array::from_fn(|k| fft_angles(&axis(k), *threshold, *keep, planner)),
         _ => return e.to_vec(),
     };
     (0..e.len()).map(|i| [axes[0][i], axes[1][i], axes[2][i]]).collect()
@@ -236,12 +228,7 @@ pub fn hemisphere_continuous(q: &mut [Rot]) {
 }
 
 /// Runs the whole pipeline on cleaned data.
-pub fn process(
-    c: &Cleaned,
-    body: &Body,
-    cfg: &PipelineConfig,
-    progress: &mut dyn Progress,
-) -> Result<Processed, ProcessError> {
+pub fn process(c: &Cleaned, body: &Body, cfg: &PipelineConfig, progress: &mut dyn Progress) -> Result<Processed, ProcessError> {
     if let Some((s, e)) = cfg.tpose {
         if !(s.is_finite() && e.is_finite() && 0.0 <= s && s <= e) {
             return Err(ProcessError::TposeRange { start: s, end: e });

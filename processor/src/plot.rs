@@ -119,14 +119,8 @@ pub fn line_chart(title: &str, xlabel: &str, ylabel: &str, series: &[Series]) ->
         );
     }
     y_grid(&mut s, ticks(y0, y1), sy);
-    let _ = writeln!(
-        s,
-        r##"<rect x="{L}" y="{T}" width="{}" height="{}" fill="none" stroke="#444"/>"##,
-        W - L - R,
-        H - T - B
-    );
-    let _ =
-        writeln!(s, r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#, (L + W - R) / 2.0, H - 12.0, esc(xlabel));
+    let _ = writeln!(s, r##"<rect x="{L}" y="{T}" width="{}" height="{}" fill="none" stroke="#444"/>"##, W - L - R, H - T - B);
+    let _ = writeln!(s, r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#, (L + W - R) / 2.0, H - 12.0, esc(xlabel));
     let _ = writeln!(
         s,
         r#"<text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">{}</text>"#,
@@ -213,12 +207,7 @@ pub fn bar_chart(title: &str, ylabel: &str, bars: &[(String, f64)]) -> String {
             esc(name)
         );
     }
-    let _ = writeln!(
-        s,
-        r##"<rect x="{L}" y="{T}" width="{}" height="{}" fill="none" stroke="#444"/>"##,
-        W - L - R,
-        H - T - B
-    );
+    let _ = writeln!(s, r##"<rect x="{L}" y="{T}" width="{}" height="{}" fill="none" stroke="#444"/>"##, W - L - R, H - T - B);
     let _ = writeln!(
         s,
         r#"<text x="16" y="{}" text-anchor="middle" transform="rotate(-90 16 {})">{}</text>"#,
@@ -249,11 +238,8 @@ pub fn plot_all(c: &Cleaned, p: &Processed, dir: &Path) -> std::io::Result<usize
     for n in &p.nodes {
         let Some((rt, re)) = &n.raw else { continue };
         for (k, axis) in AXES.iter().enumerate() {
-            let raw = Series {
-                name: "raw (relative)",
-                color: "#d62728",
-                points: rt.iter().zip(re).map(|(t, e)| (t / 1000.0, e[k])).collect(),
-            };
+            let raw =
+                Series { name: "raw (relative)", color: "#d62728", points: rt.iter().zip(re).map(|(t, e)| (t / 1000.0, e[k])).collect() };
             let done = Series {
                 name: "processed",
                 color: "#2ca02c",
@@ -280,12 +266,7 @@ pub fn plot_all(c: &Cleaned, p: &Processed, dir: &Path) -> std::io::Result<usize
                 .collect();
             write(
                 format!("{}_spectrum.svg", n.id),
-                line_chart(
-                    &format!("{} amplitude spectrum (raw)", n.id),
-                    "frequency (Hz)",
-                    "amplitude (degrees)",
-                    &series,
-                ),
+                line_chart(&format!("{} amplitude spectrum (raw)", n.id), "frequency (Hz)", "amplitude (degrees)", &series),
             )?;
         }
     }

@@ -60,10 +60,8 @@ pub struct ScanReport {
 /// message (its key and decoded payload), in file order. Other channels are skipped.
 pub fn scan(path: &Path, f: &mut dyn FnMut(&str, Message) -> Result<(), SessionError>) -> Result<ScanReport, SessionError> {
     let mut file = File::open(path).map_err(io_err(path))?;
-    let opts = LinearReaderOptions::default()
-        .with_prevalidate_chunk_crcs(true)
-        .with_skip_end_magic(true)
-        .with_record_length_limit(256 << 20);
+    let opts =
+        LinearReaderOptions::default().with_prevalidate_chunk_crcs(true).with_skip_end_magic(true).with_record_length_limit(256 << 20);
     let mut reader = LinearReader::new_with_options(opts);
     let mut channels: BTreeMap<u16, String> = BTreeMap::new();
     let mut report = ScanReport::default();

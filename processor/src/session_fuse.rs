@@ -54,8 +54,8 @@ use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
 use mocap_fusion::{
-    from_acc, from_acc_mag, measure_periods, offline_vqf_rows, Madgwick, MagInput, Mode, OfflineOut, OfflineRow,
-    OfflineRows, OfflineSink, Quat, Real, SamplePeriods, Vqf, VqfParams,
+    from_acc, from_acc_mag, measure_periods, offline_vqf_rows, Madgwick, MagInput, Mode, OfflineOut, OfflineRow, OfflineRows, OfflineSink,
+    Quat, Real, SamplePeriods, Vqf, VqfParams,
 };
 use mocap_wire::calibration::{to_si, Calibration, ImuSi, SensorCalibration};
 use mocap_wire::frame::flags;
@@ -63,10 +63,10 @@ use mocap_wire::{encode, keys, Orientation, SouSample, WIRE_VERSION};
 use serde_json::json;
 
 use crate::fuse::Filter;
-use crate::session_heading::{HeadingMode, HeadingPlan, UnitFiles};
 use crate::raw_session::{
     clock_segments, io_err, new_segment, scan, ClockSegment, Frame, Message, ScanReport, SessionError, Spool, SpoolFile, MCAP_FILE,
 };
+use crate::session_heading::{HeadingMode, HeadingPlan, UnitFiles};
 
 /// Options of a session fuse.
 #[derive(Debug, Clone)]
@@ -561,8 +561,16 @@ impl SessionFuseReport {
     pub fn summary(&self) -> Vec<String> {
         let mut v = Vec::new();
         for u in &self.units {
-            let rates: Vec<String> = u.clock_segments.iter().map(|s| format!("{:.6}{}", s.rate, if s.fitted { "" } else { " (mean)" })).collect();
-            v.push(format!("{}/{}: {} frames, unit clock rate {} over {} segment(s)", u.rig, u.sou, u.frames, rates.join(", "), u.clock_segments.len()));
+            let rates: Vec<String> =
+                u.clock_segments.iter().map(|s| format!("{:.6}{}", s.rate, if s.fitted { "" } else { " (mean)" })).collect();
+            v.push(format!(
+                "{}/{}: {} frames, unit clock rate {} over {} segment(s)",
+                u.rig,
+                u.sou,
+                u.frames,
+                rates.join(", "),
+                u.clock_segments.len()
+            ));
             for s in &u.sensors {
                 let mut line = format!(
                     "  {}: {} fused of {} present ({} missing, {} frozen, {} skipped), magnetometer {} fresh, {} overflow, clipped acc {} gyr {}",
@@ -725,7 +733,12 @@ pub fn fuse_session(input: &Path, out: &Path, o: &SessionFuseOptions) -> Result<
                         n_files += 1;
                         let path = tmp.0.join(format!("{n_files}.copy"));
                         let f = File::create(&path).map_err(io_err(&path))?;
-                        copies.entry(id).or_insert(CopySpool { out: BufWriter::with_capacity(64 << 10, f), path, offset: 0, index: Vec::new() })
+                        copies.entry(id).or_insert(CopySpool {
+                            out: BufWriter::with_capacity(64 << 10, f),
+                            path,
+                            offset: 0,
+                            index: Vec::new(),
+                        })
                     }
                 };
                 let p = encode(&s);
@@ -804,7 +817,14 @@ pub fn fuse_session(input: &Path, out: &Path, o: &SessionFuseOptions) -> Result<
             outs.push(out_path);
             sensors.push(c);
         }
-        units.push(UnitReport { rig: rig.clone(), sou: sou.clone(), frames: file.frames, repeats: file.repeats, clock_segments: segments, sensors });
+        units.push(UnitReport {
+            rig: rig.clone(),
+            sou: sou.clone(),
+            frames: file.frames,
+            repeats: file.repeats,
+            clock_segments: segments,
+            sensors,
+        });
         let [a, b]: [PathBuf; 2] = outs.try_into().expect("two sensors");
         unit_files.push(UnitFiles { rig, sou, spool: file, out: [a, b], six, gyr });
     }
@@ -831,7 +851,8 @@ pub fn fuse_session(input: &Path, out: &Path, o: &SessionFuseOptions) -> Result<
     let streams = unit_files
         .into_iter()
         .map(|u| {
-            let paths: [PathBuf; 2] = std::array::from_fn(|k| plan.replace.get(&(u.rig.clone(), u.sou.clone(), k)).cloned().unwrap_or_else(|| u.out[k].clone()));
+            let paths: [PathBuf; 2] =
+                std::array::from_fn(|k| plan.replace.get(&(u.rig.clone(), u.sou.clone(), k)).cloned().unwrap_or_else(|| u.out[k].clone()));
             let turn: [Option<mocap_body::Rot>; 2] = std::array::from_fn(|k| plan.turn.get(&(u.rig.clone(), u.sou.clone(), k)).copied());
             (u.rig, u.sou, u.spool, paths, turn)
         })
@@ -857,7 +878,12 @@ enum Source {
         paths: [PathBuf; 2],
         turn: [Option<mocap_body::Rot>; 2],
     },
-    Copy { rig: String, file: File, path: PathBuf, index: std::vec::IntoIter<(u64, u64, u64, u64, u32)> },
+    Copy {
+        rig: String,
+        file: File,
+        path: PathBuf,
+        index: std::vec::IntoIter<(u64, u64, u64, u64, u32)>,
+    },
 }
 
 impl Source {
@@ -883,7 +909,15 @@ impl Source {
                         nodes[k] = Some(Orientation::Quat { w: v[0], x: v[1], y: v[2], z: v[3] });
                     }
                 }
-                Ok(Some(SouSample { format: WIRE_VERSION, sou: sou.clone(), epoch: f.epoch, seq: f.seq, t_us: f.t_us, device: Some(f.device), nodes }))
+                Ok(Some(SouSample {
+                    format: WIRE_VERSION,
+                    sou: sou.clone(),
+                    epoch: f.epoch,
+                    seq: f.seq,
+                    t_us: f.t_us,
+                    device: Some(f.device),
+                    nodes,
+                }))
             }
             Source::Copy { file, path, index, .. } => {
                 let Some((_, _, _, off, len)) = index.next() else { return Ok(None) };

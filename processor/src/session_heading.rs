@@ -36,11 +36,11 @@ use nalgebra::{UnitQuaternion, Vector3};
 use serde_json::{json, Value};
 
 use crate::heading::{HeadingSettings, HeadingState, HingeAxes, JointAxes, JointHeading, JointSample, TwoDofAxes};
-use mocap_body::JointKind;
 use crate::interp::slerp;
 use crate::raw_session::{io_err, FrameReader, SessionError, SpoolFile};
 use crate::session_fuse::QuatWriter;
 use crate::tpose::MeanRotation;
+use mocap_body::JointKind;
 
 /// The estimator's sample rate (Hz): a multiple of its 5 Hz data rate.
 pub const GRID_HZ: f64 = 100.0;
@@ -263,9 +263,7 @@ pub(crate) fn hinge_pairs(body: &Body, raw: &[(String, String)]) -> Vec<(String,
     let mut v = Vec::new();
     let rigs: std::collections::BTreeSet<&String> = raw.iter().map(|(r, _)| r).collect();
     for rig in rigs {
-        let has = |node: &str| {
-            mocap_body::split_node_id(node).is_some_and(|(sou, _)| raw.iter().any(|(r, s)| r == rig && s == sou))
-        };
+        let has = |node: &str| mocap_body::split_node_id(node).is_some_and(|(sou, _)| raw.iter().any(|(r, s)| r == rig && s == sou));
         for (c, _) in body.constrained_joints() {
             let Some(p) = body.parent_index(c) else { continue };
             if has(&body.nodes()[c].id) && has(&body.nodes()[p].id) {
@@ -354,7 +352,11 @@ pub(crate) fn plan(
     });
     let no_joints = body.joints_note();
     if let Some(note) = no_joints {
-        plan.warnings.push(format!("warning: --heading {}: body {:?}: {note}; the heading is each sensor's own fusion", mode.name(), body.name));
+        plan.warnings.push(format!(
+            "warning: --heading {}: body {:?}: {note}; the heading is each sensor's own fusion",
+            mode.name(),
+            body.name
+        ));
         record["note"] = json!(format!("{note} (body {:?})", body.name));
     } else if pairs.is_empty() {
         let note = "no hinge joint of the body has both its sensors in raw mode: no heading correction possible";

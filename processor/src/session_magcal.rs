@@ -183,7 +183,9 @@ impl Gather {
             self.end_run();
             return;
         }
-        let still = (0..3).all(|i| b.gmax[i] - b.gmin[i] <= STILL_GYR_DPS) && b.amax - b.amin <= STILL_ACC_G && b.last - b.start >= BLOCK_US * 8 / 10;
+        let still = (0..3).all(|i| b.gmax[i] - b.gmin[i] <= STILL_GYR_DPS)
+            && b.amax - b.amin <= STILL_ACC_G
+            && b.last - b.start >= BLOCK_US * 8 / 10;
         if still {
             let r = self.run.get_or_insert((b.start, b.start, [0.0; 3], 0));
             r.1 = b.last;
@@ -291,10 +293,10 @@ pub fn fit_session(session: &Path, sou: &str, rig: Option<&str>) -> Result<Sessi
     let (rig, spool) = match spools.len() {
         0 => {
             return Err(SessionError::Bad(format!(
-                "{}: no raw frames of SOU {sou}{} (mocap/<rig>/raw/{sou}): record the figure 8 with the unit in raw mode (firmware LINE=v3)",
-                log.display(),
-                rig.map(|r| format!(" on rig {r}")).unwrap_or_default()
-            )))
+            "{}: no raw frames of SOU {sou}{} (mocap/<rig>/raw/{sou}): record the figure 8 with the unit in raw mode (firmware LINE=v3)",
+            log.display(),
+            rig.map(|r| format!(" on rig {r}")).unwrap_or_default()
+        )))
         }
         1 => spools.into_iter().next().expect("one"),
         _ => return Err(SessionError::Bad(format!("SOU {sou} was recorded on several rigs ({}): choose one with --rig", rigs.join(", ")))),
@@ -344,7 +346,16 @@ fn fit_sensor(node: &str, g: Gather) -> Result<SensorFit, Refusal> {
         ));
     }
     let gyro_bias_dps = g.best.map(|(len, sum, n)| (sum.map(|s| s / n as f64), len as f64 * 1e-6));
-    Ok(SensorFit { node: node.to_string(), cal, coverage: cov, cells, samples: g.mag.len(), overflow: g.overflow, stuck: g.stuck, gyro_bias_dps })
+    Ok(SensorFit {
+        node: node.to_string(),
+        cal,
+        coverage: cov,
+        cells,
+        samples: g.mag.len(),
+        overflow: g.overflow,
+        stuck: g.stuck,
+        gyro_bias_dps,
+    })
 }
 
 /// `base` with the fits' magnetometer entries (and gyro bias start values) replaced; every other
@@ -423,7 +434,14 @@ mod still_tests {
         let fr = frames(&c);
         let mut g = Gather::default();
         for f in fr.iter().take_while(|f| f.real_us < 35e6) {
-            let frame = Frame { epoch: 1, seq: f.frame.seq as u64, t_us: 0, device: mocap_wire::DeviceStamp { seq: f.frame.seq, t_us: f.unit_us, flags: f.frame.flags }, ranges: f.frame.ranges, sensors: f.frame.sensors };
+            let frame = Frame {
+                epoch: 1,
+                seq: f.frame.seq as u64,
+                t_us: 0,
+                device: mocap_wire::DeviceStamp { seq: f.frame.seq, t_us: f.unit_us, flags: f.frame.flags },
+                ranges: f.frame.ranges,
+                sensors: f.frame.sensors,
+            };
             g.take(&frame, 0, false);
         }
         g.end_block();

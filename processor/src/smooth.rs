@@ -114,11 +114,7 @@ impl FromStr for SmoothSpec {
             "fft" => &["threshold", "keep"],
             "quat-gaussian" => &["sigma"],
             "one-euro" => &["mincutoff", "beta", "dcutoff"],
-            _ => {
-                return Err(err(format!(
-                    "unknown filter {kind:?}; one of gaussian, fft, quat-gaussian, one-euro, none"
-                )))
-            }
+            _ => return Err(err(format!("unknown filter {kind:?}; one of gaussian, fft, quat-gaussian, one-euro, none"))),
         };
         for (k, vs) in &kv {
             if !allowed.contains(&k.as_str()) {
@@ -452,15 +448,7 @@ impl QuatGaussianLag {
     }
 
     fn new_like(other: &Self) -> Self {
-        QuatGaussianLag {
-            kernel: other.kernel.clone(),
-            r: other.r,
-            buf: Default::default(),
-            base: 0,
-            received: 0,
-            next_out: 0,
-            prev: None,
-        }
+        QuatGaussianLag { kernel: other.kernel.clone(), r: other.r, buf: Default::default(), base: 0, received: 0, next_out: 0, prev: None }
     }
 }
 
@@ -522,15 +510,9 @@ mod tests {
     #[test]
     fn spec_parsing() {
         assert_eq!("none".parse::<SmoothSpec>().unwrap(), SmoothSpec::None);
-        assert_eq!(
-            "gaussian:sigma=1,2,3".parse::<SmoothSpec>().unwrap(),
-            SmoothSpec::Gaussian { x: 1.0, y: 2.0, z: 3.0 }
-        );
+        assert_eq!("gaussian:sigma=1,2,3".parse::<SmoothSpec>().unwrap(), SmoothSpec::Gaussian { x: 1.0, y: 2.0, z: 3.0 });
         assert_eq!("gaussian:sigma=2".parse::<SmoothSpec>().unwrap(), SmoothSpec::Gaussian { x: 2.0, y: 2.0, z: 2.0 });
-        assert_eq!(
-            "fft:threshold=0.5,keep=0.3".parse::<SmoothSpec>().unwrap(),
-            SmoothSpec::Fft { threshold: 0.5, keep: 0.3 }
-        );
+        assert_eq!("fft:threshold=0.5,keep=0.3".parse::<SmoothSpec>().unwrap(), SmoothSpec::Fft { threshold: 0.5, keep: 0.3 });
         assert_eq!(
             "one-euro:mincutoff=1.5,beta=0.2".parse::<SmoothSpec>().unwrap(),
             SmoothSpec::OneEuro { mincutoff: 1.5, beta: 0.2, dcutoff: 1.0 }

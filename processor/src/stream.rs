@@ -27,9 +27,15 @@ use crate::tpose::Calibration;
 #[derive(Debug, Clone, PartialEq)]
 pub enum LiveSmooth {
     None,
-    OneEuro { mincutoff: f64, beta: f64, dcutoff: f64 },
+    OneEuro {
+        mincutoff: f64,
+        beta: f64,
+        dcutoff: f64,
+    },
     /// Fixed lag: σ in frames.
-    QuatGaussian { sigma: f64 },
+    QuatGaussian {
+        sigma: f64,
+    },
 }
 
 impl LiveSmooth {
@@ -291,8 +297,7 @@ impl Streamer {
         // Forward kinematics back to world orientations.
         let n = self.body.nodes().len();
         let mut world: Vec<Option<Rot>> = vec![None; n];
-        let rel: std::collections::HashMap<&str, Rot> =
-            f.joints.iter().filter_map(|j| Some((j.node.as_str(), from_wxyz(j.q)?))).collect();
+        let rel: std::collections::HashMap<&str, Rot> = f.joints.iter().filter_map(|j| Some((j.node.as_str(), from_wxyz(j.q)?))).collect();
         for i in 0..n {
             let id = self.body.nodes()[i].id.as_str();
             let Some(r) = rel.get(id) else {
@@ -427,13 +432,8 @@ impl Streamer {
         let smoothed: Vec<Rot> = outs.into_iter().flatten().collect();
         let lag_t = if lagging { self.lag_times.pop_front() } else { None };
         let t_out = lag_t.unwrap_or(t);
-        let joints = self
-            .body
-            .nodes()
-            .iter()
-            .zip(&smoothed)
-            .map(|(n, q)| PoseJoint { node: n.id.clone(), q: [q.w, q.i, q.j, q.k] })
-            .collect();
+        let joints =
+            self.body.nodes().iter().zip(&smoothed).map(|(n, q)| PoseJoint { node: n.id.clone(), q: [q.w, q.i, q.j, q.k] }).collect();
         let f = PoseFrame { format: WIRE_VERSION, epoch: self.epoch, seq: self.seq, t_us: t_out, joints };
         self.seq += 1;
         Some(f)
@@ -489,7 +489,13 @@ mod tests {
             direction: [0.0, 0.0, 1.0],
             length: 0.1,
         };
-        Body::new("chain".into(), String::new(), vec![n("A0_0", None), n("A0_1", Some("A0_0")), n("A1_0", Some("A0_1")), n("A1_1", Some("A1_0"))], "t").unwrap()
+        Body::new(
+            "chain".into(),
+            String::new(),
+            vec![n("A0_0", None), n("A0_1", Some("A0_0")), n("A1_0", Some("A0_1")), n("A1_1", Some("A1_0"))],
+            "t",
+        )
+        .unwrap()
     }
 
     #[test]
@@ -510,7 +516,7 @@ mod tests {
         for f in &frames {
             let rel = from_wxyz(f.joints[2].q).unwrap();
             // Without interpolation of the parent this would be off by 90°/s × 13 ms ≈ 1.2°.
-            assert!((rel.angle() .to_degrees() - 30.0).abs() < 0.05, "t {} rel {:.3}°", f.t_us, rel.angle().to_degrees());
+            assert!((rel.angle().to_degrees() - 30.0).abs() < 0.05, "t {} rel {:.3}°", f.t_us, rel.angle().to_degrees());
             let anchor = from_wxyz(f.joints[0].q).unwrap();
             let want = yaw(90.0 * f.t_us as f64 / 1e6);
             assert!(anchor.angle_to(&want).to_degrees() < 0.05);
@@ -593,7 +599,12 @@ mod tests {
         let mut st = settings(LiveSmooth::None);
         st.tpose_leading_s = Some(0.5);
         let mut s = Streamer::new(chain(), st, 7);
-        let mount = [yaw(0.0), from_euler_zyx(EulerZyx { yaw: 5.0, pitch: 10.0, roll: -7.0 }), yaw(20.0), from_euler_zyx(EulerZyx { yaw: 0.0, pitch: -12.0, roll: 4.0 })];
+        let mount = [
+            yaw(0.0),
+            from_euler_zyx(EulerZyx { yaw: 5.0, pitch: 10.0, roll: -7.0 }),
+            yaw(20.0),
+            from_euler_zyx(EulerZyx { yaw: 0.0, pitch: -12.0, roll: 4.0 }),
+        ];
         let heading = yaw(40.0);
         let mut last = None;
         for k in 0..100u64 {
@@ -602,7 +613,11 @@ mod tests {
             let bend = if t > 1_000_000 { from_euler_zyx(EulerZyx { yaw: 0.0, pitch: 45.0, roll: 0.0 }) } else { Rot::identity() };
             let seg = [heading, heading, heading, heading * bend];
             let sensors: Vec<Rot> = seg.iter().zip(&mount).map(|(g, m)| g * m).collect();
-            for f in s.push_sou(&sample("A0", k, t, sensors[0], sensors[1])).into_iter().chain(s.push_sou(&sample("A1", k, t, sensors[2], sensors[3]))) {
+            for f in s
+                .push_sou(&sample("A0", k, t, sensors[0], sensors[1]))
+                .into_iter()
+                .chain(s.push_sou(&sample("A1", k, t, sensors[2], sensors[3])))
+            {
                 last = Some(f);
             }
         }

@@ -158,8 +158,7 @@ impl Synth {
             .map(|(i, _)| {
                 if i == 0 {
                     // The anchor is mounted facing forward: tilted, never turned.
-                    let (p, r) =
-                        (rng.range(-1.0, 1.0) * config.mounting_deg, rng.range(-1.0, 1.0) * config.mounting_deg);
+                    let (p, r) = (rng.range(-1.0, 1.0) * config.mounting_deg, rng.range(-1.0, 1.0) * config.mounting_deg);
                     from_euler_zyx(EulerZyx { yaw: 0.0, pitch: p, roll: r })
                 } else {
                     random_rotation(&mut rng, config.mounting_deg)
@@ -213,8 +212,7 @@ impl Synth {
                 None => Rot::identity(),
             };
             let s = c.noise_deg.to_radians();
-            let noise =
-                UnitQuaternion::from_scaled_axis(Vector3::new(rng.normal() * s, rng.normal() * s, rng.normal() * s));
+            let noise = UnitQuaternion::from_scaled_axis(Vector3::new(rng.normal() * s, rng.normal() * s, rng.normal() * s));
             let e = to_sou_euler(&(q * noise));
             [e.yaw, e.pitch, e.roll]
         };
@@ -289,11 +287,7 @@ impl Synth {
                         None => Rot::identity(),
                     };
                     let s = c.noise_deg.to_radians();
-                    let noise = UnitQuaternion::from_scaled_axis(Vector3::new(
-                        rng.normal() * s,
-                        rng.normal() * s,
-                        rng.normal() * s,
-                    ));
+                    let noise = UnitQuaternion::from_scaled_axis(Vector3::new(rng.normal() * s, rng.normal() * s, rng.normal() * s));
                     let e = to_sou_euler(&(q * noise));
                     [e.yaw, e.pitch, e.roll]
                 };

@@ -55,7 +55,11 @@ fn main() {
         assert_eq!(n, N, "run {run}: read back {n} samples");
         rates.push(rate);
         let size = std::fs::metadata(dir.path().join(files::MCAP_FILE)).unwrap().len();
-        eprintln!("run {run}: {rate:.0} samples/s, samples.mcap {:.1} MB, stop (finish: MCAP summary, CSV reorder buffer) {:?}", size as f64 / 1e6, stop_times[run]);
+        eprintln!(
+            "run {run}: {rate:.0} samples/s, samples.mcap {:.1} MB, stop (finish: MCAP summary, CSV reorder buffer) {:?}",
+            size as f64 / 1e6,
+            stop_times[run]
+        );
     }
     rates.sort_by(|a, b| a.total_cmp(b));
     stop_times.sort();

@@ -87,7 +87,20 @@ fn main() {
 
     let recorder = env!("CARGO_BIN_EXE_mocap-record");
     let mut rec: Child = Command::new(recorder)
-        .args(["run", "--out", out.to_str().unwrap(), "--rig", rig, "--recorder", "day", "--connect", &ep, "--no-multicast-scouting", "--listen", "tcp/127.0.0.1:0"])
+        .args([
+            "run",
+            "--out",
+            out.to_str().unwrap(),
+            "--rig",
+            rig,
+            "--recorder",
+            "day",
+            "--connect",
+            &ep,
+            "--no-multicast-scouting",
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ])
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -124,7 +137,15 @@ fn main() {
             let sou = format!("N{s}");
             let device = DeviceStamp { seq: k as u32, t_us: 7_000_000 + k * 5000, flags: 0x0f };
             let raw = RawSample {
-                format: WIRE_VERSION, sou: sou.clone(), epoch, seq: k, t_us, arrival_us: t_us + 1500, device, ranges: 0x0f, clipped: 0,
+                format: WIRE_VERSION,
+                sou: sou.clone(),
+                epoch,
+                seq: k,
+                t_us,
+                arrival_us: t_us + 1500,
+                device,
+                ranges: 0x0f,
+                clipped: 0,
                 sensors: [Some(imu(k, s as u64)), Some(imu(k + 1, s as u64))],
             };
             let fused = SouSample { format: WIRE_VERSION, sou, epoch, seq: k, t_us, device: Some(device), nodes: [q(k), q(k + 7)] };
@@ -154,16 +175,37 @@ fn main() {
     let dir = out.join("workday");
     let size = dir_size(&dir);
     let max_rss = rss_trace.iter().map(|x| x.1).max().unwrap_or(0);
-    println!("workday: {hours} h of {SOUS} raw-mode units at {HZ} Hz = {} frames, {total} samples (raw + fused)", frames_per_sou * SOUS as u64);
-    println!("  fed in {feed_s:.0} s ({:.0} samples/s); received {} recovered {} lost {}", total as f64 / feed_s, v["received"], v["recovered"], v["lost"]);
-    println!("  recorder RSS: max sampled {:.0} MB, peak (VmHWM) {:.0} MB; trace (hour of data → MB):", max_rss as f64 / 1024.0, peak_rec as f64 / 1024.0);
+    println!(
+        "workday: {hours} h of {SOUS} raw-mode units at {HZ} Hz = {} frames, {total} samples (raw + fused)",
+        frames_per_sou * SOUS as u64
+    );
+    println!(
+        "  fed in {feed_s:.0} s ({:.0} samples/s); received {} recovered {} lost {}",
+        total as f64 / feed_s,
+        v["received"],
+        v["recovered"],
+        v["lost"]
+    );
+    println!(
+        "  recorder RSS: max sampled {:.0} MB, peak (VmHWM) {:.0} MB; trace (hour of data → MB):",
+        max_rss as f64 / 1024.0,
+        peak_rec as f64 / 1024.0
+    );
     let step = (rss_trace.len() / 12).max(1);
     for (h, r) in rss_trace.iter().step_by(step) {
         println!("    {h:5.2} h  {:6.1} MB", *r as f64 / 1024.0);
     }
     println!("  stop: {stop_s:.2} s (target ≤ 10 s)");
-    println!("  session on disk: {:.2} GB ({})", size as f64 / 1e9,
-        std::fs::read_dir(&dir).unwrap().flatten().map(|e| format!("{} {:.2} GB", e.file_name().to_string_lossy(), e.metadata().map(|m| m.len()).unwrap_or(0) as f64 / 1e9)).collect::<Vec<_>>().join(", "));
+    println!(
+        "  session on disk: {:.2} GB ({})",
+        size as f64 / 1e9,
+        std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .map(|e| format!("{} {:.2} GB", e.file_name().to_string_lossy(), e.metadata().map(|m| m.len()).unwrap_or(0) as f64 / 1e9))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
     let (ok, secs, peak, text) = measured(Command::new(recorder).args(["verify", dir.to_str().unwrap()]));
     println!("  verify: {} in {secs:.1} s, peak RSS {peak:.0} MB", if ok { "OK" } else { "FAILED" });
     if !ok {

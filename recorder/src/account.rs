@@ -33,7 +33,9 @@ pub fn fingerprint(payload: &[u8]) -> u64 {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Offer {
     /// Record it; `recovered` if it filled a known gap.
-    Record { recovered: bool },
+    Record {
+        recovered: bool,
+    },
     Duplicate,
     /// A second sample with a seq already recorded but other bytes: forged or corrupted. Counted,
     /// never recorded, never a replacement.
@@ -367,10 +369,13 @@ mod tests {
         assert_eq!(s.lost_count(), 9);
         assert_eq!(s.offer(5, 0, now, 5), Offer::Record { recovered: true });
         assert_eq!(s.lost_count(), 8);
-        assert_eq!(s.lost, vec![
-            LostRange { from: 1, to: 4, reason: "gone from the bridge's history".into() },
-            LostRange { from: 6, to: 9, reason: "gone from the bridge's history".into() },
-        ]);
+        assert_eq!(
+            s.lost,
+            vec![
+                LostRange { from: 1, to: 4, reason: "gone from the bridge's history".into() },
+                LostRange { from: 6, to: 9, reason: "gone from the bridge's history".into() },
+            ]
+        );
         s.offer(11, 0, now, 11);
         assert!(s.missing().is_empty());
     }

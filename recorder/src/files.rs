@@ -134,7 +134,16 @@ impl OrderedCsv {
         let f = OpenOptions::new().write(true).create_new(true).open(&path).with_context(|| format!("creating {}", path.display()))?;
         let mut out = BufWriter::with_capacity(64 * 1024, f);
         writeln!(out, "{CSV_HEADER}").with_context(|| format!("writing {}", path.display()))?;
-        Ok(OrderedCsv { path, out, heap: BinaryHeap::new(), newest: 0, emitted: None, late: None, late_rows: 0, summary: SummaryAcc::default() })
+        Ok(OrderedCsv {
+            path,
+            out,
+            heap: BinaryHeap::new(),
+            newest: 0,
+            emitted: None,
+            late: None,
+            late_rows: 0,
+            summary: SummaryAcc::default(),
+        })
     }
 
     fn push(&mut self, key: RowKey, row: String) -> anyhow::Result<()> {
@@ -263,11 +272,7 @@ impl SessionWriter {
     /// Creates a binary log at `path` (which must not exist), with or without CSV files in `dir`.
     pub fn create_file(dir: &Path, path: &Path, rigs: usize, with_csv: bool) -> anyhow::Result<Self> {
         let path = path.to_path_buf();
-        let f = OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&path)
-            .with_context(|| format!("creating {}", path.display()))?;
+        let f = OpenOptions::new().write(true).create_new(true).open(&path).with_context(|| format!("creating {}", path.display()))?;
         let mut mcap = mcap::WriteOptions::new()
             .compression(None)
             .profile("")
@@ -375,7 +380,8 @@ pub struct ScanReport {
 pub fn scan(path: &Path, mut f: impl FnMut(&str, u64, &[u8])) -> anyhow::Result<ScanReport> {
     use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
     let mut file = File::open(path).with_context(|| format!("reading {}", path.display()))?;
-    let opts = LinearReaderOptions::default().with_skip_end_magic(true).with_prevalidate_chunk_crcs(true).with_record_length_limit(64 << 20);
+    let opts =
+        LinearReaderOptions::default().with_skip_end_magic(true).with_prevalidate_chunk_crcs(true).with_record_length_limit(64 << 20);
     let mut reader = LinearReader::new_with_options(opts);
     let mut channels: BTreeMap<u16, String> = BTreeMap::new();
     let mut rep = ScanReport::default();

@@ -257,8 +257,13 @@ pub async fn run(config: RecorderConfig, session: zenoh::Session, shutdown: Canc
         });
     }
     drop(cmd_tx);
-    tracing::info!("mocap-record {:?}: recording {:?} into {}; control {:?}", config.name, sub_keys, config.out.display(),
-        control_rigs.iter().map(|r| keys::recorder_control(r, &config.name)).collect::<Vec<_>>());
+    tracing::info!(
+        "mocap-record {:?}: recording {:?} into {}; control {:?}",
+        config.name,
+        sub_keys,
+        config.out.display(),
+        control_rigs.iter().map(|r| keys::recorder_control(r, &config.name)).collect::<Vec<_>>()
+    );
     if let Some(name) = &config.start {
         let r = start(&state, &config, &session, name).await;
         if !r["ok"].as_bool().unwrap_or(false) {
@@ -377,7 +382,13 @@ fn accept(a: &mut Active, key: &str, inc: Incoming, payload: Vec<u8>) {
 /// the rig's bridge at the start (None: it did not answer); and a note for session.json if any.
 /// One seq counter per SOU serves its fused samples and its raw frames alike, so both begin at
 /// the same seq.
-fn stream_start(streams: &mut BTreeMap<StreamId, Stream>, snapshot: Option<&Snapshot>, id: &StreamId, seq: u64, now: Instant) -> (u64, Option<String>) {
+fn stream_start(
+    streams: &mut BTreeMap<StreamId, Stream>,
+    snapshot: Option<&Snapshot>,
+    id: &StreamId,
+    seq: u64,
+    now: Instant,
+) -> (u64, Option<String>) {
     match snapshot {
         Some((epoch, next)) if *epoch == id.epoch => (next.get(&id.sou).map(|n| n.0).unwrap_or(0), None),
         // A bridge run that began after our start: all of it is ours.
@@ -424,9 +435,9 @@ fn add_unseen(streams: &mut BTreeMap<StreamId, Stream>, rig: &str, snapshot: &Sn
             if streams.contains_key(&id) || !records(sub_keys, &key) {
                 continue;
             }
-            let start = same_sou(streams, &id).map(|s| s.start).unwrap_or_else(|| {
-                at_start.filter(|(e, _)| e == epoch).and_then(|(_, m)| m.get(sou).map(|x| x.0)).unwrap_or(0)
-            });
+            let start = same_sou(streams, &id)
+                .map(|s| s.start)
+                .unwrap_or_else(|| at_start.filter(|(e, _)| e == epoch).and_then(|(_, m)| m.get(sou).map(|x| x.0)).unwrap_or(0));
             if n > start {
                 let mut s = Stream::new(start);
                 s.end = Some(n - 1);
@@ -481,7 +492,10 @@ async fn command(state: &Shared, config: &RecorderConfig, session: &zenoh::Sessi
             }
         }
         "status" => (status(state, config), None),
-        _ => (json!({"ok": false, "error": format!("unknown command {text:?}; expected: start <session> | stop | mark <text> | status")}), None),
+        _ => (
+            json!({"ok": false, "error": format!("unknown command {text:?}; expected: start <session> | stop | mark <text> | status")}),
+            None,
+        ),
     }
 }
 
@@ -803,11 +817,7 @@ async fn fetch(session: &zenoh::Session, id: &StreamId, from: u64, to: u64) -> P
     let key = stream_key(&id.rig, &id.kind, &id.sou);
     let selector = format!("{hkey}?{}", range.to_parameters());
     let mut page = Page { samples: Vec::new(), answer: Answer::None };
-    let Ok(replies) = session
-        .get(selector)
-        .consolidation(zenoh::query::ConsolidationMode::None)
-        .timeout(Duration::from_secs(3))
-        .await
+    let Ok(replies) = session.get(selector).consolidation(zenoh::query::ConsolidationMode::None).timeout(Duration::from_secs(3)).await
     else {
         return page;
     };

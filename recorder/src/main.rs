@@ -69,7 +69,11 @@ fn main() -> std::process::ExitCode {
         Cmd::Verify { session } => match mocap_record::verify::verify(&session) {
             Ok(r) => {
                 print!("{}", r.print());
-                if r.ok() { std::process::ExitCode::SUCCESS } else { std::process::ExitCode::FAILURE }
+                if r.ok() {
+                    std::process::ExitCode::SUCCESS
+                } else {
+                    std::process::ExitCode::FAILURE
+                }
             }
             Err(e) => mocap_node::exit_code(Err(e)),
         },

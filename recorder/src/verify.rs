@@ -247,10 +247,19 @@ pub fn verify(dir: &Path) -> anyhow::Result<Report> {
         r.warnings.push(format!("the session was not closed cleanly (status {:?}); `repair` settles it", meta.status));
     }
     let (log, rep) = scan_log(&dir.join(MCAP_FILE))?;
-    r.info.push(format!("{}: {} samples in CRC-checked chunks{}", MCAP_FILE, rep.messages, if rep.closed { "" } else { ", no summary/footer" }));
+    r.info.push(format!(
+        "{}: {} samples in CRC-checked chunks{}",
+        MCAP_FILE,
+        rep.messages,
+        if rep.closed { "" } else { ", no summary/footer" }
+    ));
     if let Some(t) = &rep.torn {
         let msg = format!("{MCAP_FILE}: torn tail after the last complete record ({t})");
-        if clean { r.errors.push(msg) } else { r.warnings.push(msg) }
+        if clean {
+            r.errors.push(msg)
+        } else {
+            r.warnings.push(msg)
+        }
     }
     if !rep.closed && clean {
         r.errors.push(format!("{MCAP_FILE} has no footer although the session is marked {:?}", meta.status));
@@ -259,7 +268,11 @@ pub fn verify(dir: &Path) -> anyhow::Result<Report> {
         r.errors.push(format!("{MCAP_FILE}: {} messages do not decode", log.undecodable));
     }
     if log.mismatched_n > 0 {
-        r.errors.push(format!("{MCAP_FILE}: {} messages whose channel key does not name their payload's SOU: {}", log.mismatched_n, log.mismatched.join("; ")));
+        r.errors.push(format!(
+            "{MCAP_FILE}: {} messages whose channel key does not name their payload's SOU: {}",
+            log.mismatched_n,
+            log.mismatched.join("; ")
+        ));
     }
     let declared: BTreeMap<Key, &StreamCounts> =
         meta.streams.iter().map(|c| ((c.rig.clone(), c.kind.clone(), c.sou.clone(), c.epoch), c)).collect();
@@ -287,13 +300,22 @@ pub fn verify(dir: &Path) -> anyhow::Result<Report> {
             if conflicts > 0 { format!(", {conflicts} conflicting copies refused") } else { String::new() }
         ));
         if conflicts > 0 {
-            r.warnings.push(format!("{}/{}/{}: {conflicts} samples arrived twice with different bytes (forged or corrupted; the first was kept): seqs {:?}",
-                k.0, k.1, k.2, declared.get(k).map(|c| c.conflict_seqs.clone()).unwrap_or_default()));
+            r.warnings.push(format!(
+                "{}/{}/{}: {conflicts} samples arrived twice with different bytes (forged or corrupted; the first was kept): seqs {:?}",
+                k.0,
+                k.1,
+                k.2,
+                declared.get(k).map(|c| c.conflict_seqs.clone()).unwrap_or_default()
+            ));
         }
         if !undeclared.is_empty() {
             undeclared.truncate(20);
             let msg = format!("{}/{}/{} epoch {}: sequence gaps not declared lost: {undeclared:?}", k.0, k.1, k.2, k.3);
-            if clean { r.errors.push(msg) } else { r.warnings.push(msg) }
+            if clean {
+                r.errors.push(msg)
+            } else {
+                r.warnings.push(msg)
+            }
         }
         match declared.get(k) {
             Some(c) if clean && c.received != set.len() => r.errors.push(format!(
@@ -325,7 +347,11 @@ pub fn verify(dir: &Path) -> anyhow::Result<Report> {
             Ok(f) => f,
             Err(e) => {
                 let msg = format!("{name}: {e}");
-                if clean { r.errors.push(msg) } else { r.warnings.push(msg) }
+                if clean {
+                    r.errors.push(msg)
+                } else {
+                    r.warnings.push(msg)
+                }
                 continue;
             }
         };
@@ -356,7 +382,11 @@ pub fn verify(dir: &Path) -> anyhow::Result<Report> {
             };
             // After a crash the CSV can lack the rows still in the reorder buffer, or run past the
             // binary log's last complete chunk; `repair` rebuilds it from the log.
-            if clean { r.errors.push(msg) } else { r.warnings.push(msg) }
+            if clean {
+                r.errors.push(msg)
+            } else {
+                r.warnings.push(msg)
+            }
         }
         if clean && out_of_order > 0 {
             r.errors.push(format!("{name}: rows are not in time order ({out_of_order} rows earlier than a row before them)"));
@@ -514,8 +544,10 @@ mod tests {
         }
         let streams: Vec<serde_json::Value> = per
             .iter()
-            .map(|(sou, n)| serde_json::json!({"rig": "r", "kind": "sou", "sou": sou, "epoch": 5, "first_seq": 0,
-                "last_seq": n - 1, "received": n, "recovered": 0, "lost": 0, "lost_ranges": [], "duplicates": 0}))
+            .map(|(sou, n)| {
+                serde_json::json!({"rig": "r", "kind": "sou", "sou": sou, "epoch": 5, "first_seq": 0,
+                "last_seq": n - 1, "received": n, "recovered": 0, "lost": 0, "lost_ranges": [], "duplicates": 0})
+            })
             .collect();
         let meta = serde_json::json!({"format": 1, "name": "t", "recorder": "x", "status": "stopped", "rigs": ["r"],
             "keys": ["mocap/r/sou/*"], "start_utc": "", "start_us": 0, "stop_utc": null, "stop_us": null, "software": "",

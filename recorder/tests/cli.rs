@@ -18,7 +18,8 @@ fn verify_and_repair_name_what_is_wrong() {
     let (code, out) = run(&["repair", d.path().to_str().unwrap()]);
     assert_eq!(code, 1, "{out}");
     assert!(out.contains("not a session file"), "{out}");
-    let (code, out) = run(&["run", "--out", d.path().to_str().unwrap(), "--rig", "a b", "--no-multicast-scouting", "--listen", "tcp/127.0.0.1:0"]);
+    let (code, out) =
+        run(&["run", "--out", d.path().to_str().unwrap(), "--rig", "a b", "--no-multicast-scouting", "--listen", "tcp/127.0.0.1:0"]);
     assert_eq!(code, 1, "{out}");
     assert!(out.contains("--rig"), "{out}");
 }

@@ -99,28 +99,28 @@ async fn throughput() {
                 let t0 = Instant::now();
                 // Reads of 512 bytes, like a serial port's, round robin over the ports.
                 for c in 0..chunks[0].len() {
-                  for k in 0..12 {
-                    let Some(chunk) = chunks[k].get(c) else { continue };
-                    let (codec, buf) = (&mut codecs[k], &mut bufs[k]);
-                    buf.extend_from_slice(chunk);
-                    while let Some(item) = codec.decode(buf).unwrap() {
-                        if let SouLine::Sample(line) = item {
-                            if mode == 0 {
+                    for k in 0..12 {
+                        let Some(chunk) = chunks[k].get(c) else { continue };
+                        let (codec, buf) = (&mut codecs[k], &mut bufs[k]);
+                        buf.extend_from_slice(chunk);
+                        while let Some(item) = codec.decode(buf).unwrap() {
+                            if let SouLine::Sample(line) = item {
+                                if mode == 0 {
+                                    n += 1;
+                                    continue;
+                                }
+                                let now = Instant::now();
+                                let (s, payload) = hub.accept(&names[k], line, hub.clock.at(now), now).unwrap();
+                                if mode == 2 {
+                                    let idx = s.sou[1..].parse::<usize>().unwrap();
+                                    pubs[idx].put(s.seq, payload).unwrap();
+                                } else {
+                                    std::hint::black_box(payload);
+                                }
                                 n += 1;
-                                continue;
                             }
-                            let now = Instant::now();
-                            let (s, payload) = hub.accept(&names[k], line, hub.clock.at(now), now).unwrap();
-                            if mode == 2 {
-                                let idx = s.sou[1..].parse::<usize>().unwrap();
-                                pubs[idx].put(s.seq, payload).unwrap();
-                            } else {
-                                std::hint::black_box(payload);
-                            }
-                            n += 1;
                         }
                     }
-                  }
                 }
                 let rate = n as f64 / t0.elapsed().as_secs_f64();
                 [&mut decode_only, &mut no_put, &mut full][mode].push(rate);
@@ -153,9 +153,17 @@ fn item(feed: Feed, i: usize, k: usize) -> Vec<u8> {
             // A slowly turning sensor pair: counts that change every frame (never "frozen").
             let s = |j: i16| Some(mocap_wire::RawImu { acc: [j, -j, 2048], gyr: [164 + j, -20, 3], mag: [160, j, -290] });
             let j = (k % 50) as i16;
-            let fl = flags::S0_PRESENT | flags::S1_PRESENT | if k.is_multiple_of(2) { flags::S0_MAG_FRESH | flags::S1_MAG_FRESH } else { 0 };
-            mocap_wire::V3Frame { sou: format!("N{i}"), seq: k as u32, t_us: 1000 + 5000 * k as u32, flags: fl, ranges: ranges::FULL, sensors: [s(j), s(-j)] }
-                .to_wire()
+            let fl =
+                flags::S0_PRESENT | flags::S1_PRESENT | if k.is_multiple_of(2) { flags::S0_MAG_FRESH | flags::S1_MAG_FRESH } else { 0 };
+            mocap_wire::V3Frame {
+                sou: format!("N{i}"),
+                seq: k as u32,
+                t_us: 1000 + 5000 * k as u32,
+                flags: fl,
+                ranges: ranges::FULL,
+                sensors: [s(j), s(-j)],
+            }
+            .to_wire()
         }
     }
 }
@@ -171,10 +179,8 @@ async fn latency(feed: Feed) {
     let (bridge_session, client) = pair().await;
     let n_lines = (rate * SECONDS) as usize;
     // write instants per SOU and line index; receive instants per SOU and seq (= line index)
-    let writes: Arc<Vec<Mutex<Vec<Option<Instant>>>>> =
-        Arc::new((0..sous).map(|_| Mutex::new(vec![None; n_lines])).collect());
-    let recvs: Arc<Vec<Mutex<Vec<Option<Instant>>>>> =
-        Arc::new((0..sous).map(|_| Mutex::new(vec![None; n_lines])).collect());
+    let writes: Arc<Vec<Mutex<Vec<Option<Instant>>>>> = Arc::new((0..sous).map(|_| Mutex::new(vec![None; n_lines])).collect());
+    let recvs: Arc<Vec<Mutex<Vec<Option<Instant>>>>> = Arc::new((0..sous).map(|_| Mutex::new(vec![None; n_lines])).collect());
     let r = recvs.clone();
     let _sub = client
         .declare_subscriber(keys::sou_all(rig))

@@ -352,15 +352,7 @@ impl Hub {
         // millisecond now and then and failed the secure soak's row comparison).
         let t_us = t_us.max(s.last_t_us);
         s.last_t_us = t_us;
-        let sample = SouSample {
-            format: WIRE_VERSION,
-            sou: line.sou,
-            epoch,
-            seq: s.next_seq,
-            t_us,
-            device,
-            nodes: line.nodes,
-        };
+        let sample = SouSample { format: WIRE_VERSION, sou: line.sou, epoch, seq: s.next_seq, t_us, device, nodes: line.nodes };
         s.next_seq += 1;
         let payload = mocap_wire::encode(&sample);
         let horizon = t_us.saturating_sub(self.history_for.as_micros() as u64);
@@ -605,9 +597,7 @@ mod tests {
         }
         assert_eq!(h.history_span("N1"), Some((150, 249)));
         let e = h.epoch();
-        let seqs = |a: &HistoryAnswer| -> Vec<u64> {
-            a.payloads.iter().map(|p| mocap_wire::decode::<SouSample>(p).unwrap().seq).collect()
-        };
+        let seqs = |a: &HistoryAnswer| -> Vec<u64> { a.payloads.iter().map(|p| mocap_wire::decode::<SouSample>(p).unwrap().seq).collect() };
         let a = h.history(StreamKind::Sou, "N1", SeqRange { epoch: e, from: 140, to: 155 }, 1000).unwrap();
         assert_eq!(seqs(&a), (150..=155).collect::<Vec<_>>());
         assert_eq!((a.served, a.held, a.truncated), (Some((150, 155)), Some((150, 249)), false));

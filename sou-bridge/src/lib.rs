@@ -69,9 +69,7 @@ pub fn bound_stalled_link_wait(config: &mut zenoh::Config, wait: Option<Duration
         }
         (None, _) => STALLED_LINK_WAIT.as_micros() as u64,
     };
-    config
-        .insert_json5(WAIT_BEFORE_CLOSE, &us.to_string())
-        .map_err(|e| anyhow::anyhow!("Zenoh option {WAIT_BEFORE_CLOSE} = {us}: {e}"))
+    config.insert_json5(WAIT_BEFORE_CLOSE, &us.to_string()).map_err(|e| anyhow::anyhow!("Zenoh option {WAIT_BEFORE_CLOSE} = {us}: {e}"))
 }
 
 /// The default port globs: USB serial adapters (CH340/FTDI) and CDC-ACM boards.
@@ -197,13 +195,7 @@ pub async fn run(config: BridgeConfig, session: zenoh::Session, shutdown: Cancel
     tasks.spawn_on(serve::serve_history(session.clone(), hub.clone(), hub::StreamKind::Sou, shutdown.clone()), &on);
     tasks.spawn_on(serve::serve_history(session.clone(), hub.clone(), hub::StreamKind::Raw, shutdown.clone()), &on);
     tasks.spawn_on(serve::watch_connections(session.clone(), hub.clone(), shutdown.clone()), &on);
-    tracing::info!(
-        "sou-bridge {} rig {:?} epoch {} ports {:?}",
-        env!("CARGO_PKG_VERSION"),
-        config.rig,
-        hub.epoch(),
-        config.ports
-    );
+    tracing::info!("sou-bridge {} rig {:?} epoch {} ports {:?}", env!("CARGO_PKG_VERSION"), config.rig, hub.epoch(), config.ports);
     let settings = PortSettings { baud: config.baud, silence: config.silence, no_data_after: config.no_data_after };
     let mut scan = tokio::time::interval(config.rescan);
     let mut warned_empty = false;

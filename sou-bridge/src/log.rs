@@ -37,7 +37,6 @@ pub fn table4_sample(s: &mocap_wire::SouSample) -> String {
     table4_row(s.t_us, &s.sou, &s.nodes)
 }
 
-
 /// Cloneable handle the port tasks write through.
 #[derive(Clone)]
 pub struct LogSender {

@@ -294,7 +294,11 @@ impl<S> ReadStamp<S> {
 }
 
 impl<S: tokio::io::AsyncRead + Unpin> tokio::io::AsyncRead for ReadStamp<S> {
-    fn poll_read(self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>, buf: &mut tokio::io::ReadBuf<'_>) -> std::task::Poll<std::io::Result<()>> {
+    fn poll_read(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
         let me = self.get_mut();
         let before = buf.filled().len();
         let r = std::pin::Pin::new(&mut me.inner).poll_read(cx, buf);

@@ -95,11 +95,8 @@ pub fn declare(
     settings: &PublishSettings,
 ) -> zenoh::Result<StreamPublisher> {
     let key = key(&hub.rig, kind, sou);
-    let publisher = session
-        .declare_publisher(key.clone())
-        .congestion_control(CongestionControl::Drop)
-        .priority(Priority::DataHigh)
-        .wait()?;
+    let publisher =
+        session.declare_publisher(key.clone()).congestion_control(CongestionControl::Drop).priority(Priority::DataHigh).wait()?;
     let id = publisher.id();
     // zenoh-ext's key for a sequenced publisher without metadata (the `_` is its empty chunk).
     let adv = format!("{key}/@adv/pub/{}/{}/_", id.zid().into_keyexpr(), id.eid());
@@ -145,7 +142,6 @@ impl StreamPublisher {
     pub fn key_expr(&self) -> &zenoh::key_expr::KeyExpr<'static> {
         self.publisher.key_expr()
     }
-
 }
 
 impl Drop for StreamPublisher {

@@ -289,7 +289,10 @@ impl RawUnit {
                     match Vqf::new(periods) {
                         Ok(mut v) => {
                             if let Some(b) = s.calibration.as_ref().and_then(|c| c.gyro_bias_dps) {
-                                v.set_bias(b.map(f64::to_radians), s.calibration.as_ref().and_then(|c| c.gyro_bias_sigma_dps).map(f64::to_radians));
+                                v.set_bias(
+                                    b.map(f64::to_radians),
+                                    s.calibration.as_ref().and_then(|c| c.gyro_bias_sigma_dps).map(f64::to_radians),
+                                );
                             }
                             s.vqf.insert(v)
                         }
@@ -336,7 +339,13 @@ impl RawUnit {
                 let (rest, bias, sigma, dist, stats) = match &s.vqf {
                     Some(v) => {
                         let b = v.bias();
-                        (Some(v.rest_detected()), Some(b.deg_s()), Some(b.sigma_rad_s.to_degrees()), Some(v.mag_disturbance()), Some(v.stats()))
+                        (
+                            Some(v.rest_detected()),
+                            Some(b.deg_s()),
+                            Some(b.sigma_rad_s.to_degrees()),
+                            Some(v.mag_disturbance()),
+                            Some(v.stats()),
+                        )
                     }
                     None => (None, None, None, None, None),
                 };
@@ -446,7 +455,10 @@ mod tests {
         for k in 0..2000u32 {
             // The unit's clock wraps during the run; arrivals 1.2 ms after the reads.
             let t = 0xFFFF_0000u32.wrapping_add(k * 5000);
-            let p = u.process(&frame(k, t, Some(level((k % 3) as i16)), Some(level(1)), flags::S0_MAG_FRESH | flags::S1_MAG_FRESH), 1_000_000_000 + k as u64 * 5000 + 1200);
+            let p = u.process(
+                &frame(k, t, Some(level((k % 3) as i16)), Some(level(1)), flags::S0_MAG_FRESH | flags::S1_MAG_FRESH),
+                1_000_000_000 + k as u64 * 5000 + 1200,
+            );
             if let Some(l) = last {
                 assert!(p.t_us > l);
             }
@@ -557,8 +569,12 @@ mod tests {
     fn calibration_files_are_checked_and_applied() {
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("cal.json");
-        std::fs::write(&p, r#"{"format": 1, "sensors": {"N3_0": {"acc_offset_g": [0.1, 0, 0], "acc_scale": [1, 1, 1.5],
-            "mag_hard_iron_ut": [10, 0, 0], "mag_soft_iron": [[2,0,0],[0,1,0],[0,0,1]], "gyro_bias_dps": [1, 0, 0]}}}"#).unwrap();
+        std::fs::write(
+            &p,
+            r#"{"format": 1, "sensors": {"N3_0": {"acc_offset_g": [0.1, 0, 0], "acc_scale": [1, 1, 1.5],
+            "mag_hard_iron_ut": [10, 0, 0], "mag_soft_iron": [[2,0,0],[0,1,0],[0,0,1]], "gyro_bias_dps": [1, 0, 0]}}}"#,
+        )
+        .unwrap();
         let c = load_calibration(&p).unwrap();
         let imu = RawImu::from_counts([2048, 0, 2048, 164, 0, 0, 100, 0, 0]);
         let ImuSi { gyr: g, acc: a, mag: m } = to_si(&imu, ranges::FULL, c.sensors.get("N3_0"));

@@ -16,7 +16,8 @@ fn bad_arguments_are_refused_with_a_message() {
     let (code, out) = run(env!("CARGO_BIN_EXE_sou-sim"), &["--rate", "0", "--count", "1", "--dir", "/tmp", "--duration", "0"]);
     assert_eq!(code, 1, "{out}");
     assert!(out.contains("--rate 0"), "{out}");
-    let (code, out) = run(env!("CARGO_BIN_EXE_sou-bridge"), &["--rig", "bad/rig", "--no-multicast-scouting", "--listen", "tcp/127.0.0.1:0"]);
+    let (code, out) =
+        run(env!("CARGO_BIN_EXE_sou-bridge"), &["--rig", "bad/rig", "--no-multicast-scouting", "--listen", "tcp/127.0.0.1:0"]);
     assert_eq!(code, 1, "{out}");
     assert!(out.contains("--rig") && out.contains("bad/rig"), "{out}");
     let (code, out) = run(env!("CARGO_BIN_EXE_sou-bridge"), &["--connect", "nonsense"]);

@@ -120,14 +120,20 @@ async fn main() {
     };
     let n = studio_lat.len();
     println!("input: {seq} frames of 12 joints at {hz} Hz over {seconds} s (+2 s warm-up); {clients} browsers");
-    println!("frames per browser: {per_client:?} ({:.1}/s each); skipped by the 60 Hz throttle: {skipped}",
-        per_client.first().copied().unwrap_or(0) as f64 / seconds);
+    println!(
+        "frames per browser: {per_client:?} ({:.1}/s each); skipped by the 60 Hz throttle: {skipped}",
+        per_client.first().copied().unwrap_or(0) as f64 / seconds
+    );
     println!(
         "studio: Zenoh sample → WebSocket send, {n} sends: p50 {} µs, p99 {} µs, max {} µs",
-        pct(&mut studio_lat, 0.5), pct(&mut studio_lat, 0.99), pct(&mut studio_lat, 1.0)
+        pct(&mut studio_lat, 0.5),
+        pct(&mut studio_lat, 0.99),
+        pct(&mut studio_lat, 1.0)
     );
     println!(
         "whole hop: publisher put → received by the client: p50 {} µs, p99 {} µs, max {} µs",
-        pct(&mut e2e, 0.5), pct(&mut e2e, 0.99), pct(&mut e2e, 1.0)
+        pct(&mut e2e, 0.5),
+        pct(&mut e2e, 0.99),
+        pct(&mut e2e, 1.0)
     );
 }

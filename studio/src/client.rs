@@ -327,8 +327,13 @@ async fn read(
             _ => {
                 let rig = cmd.rig().map(str::to_string).or_else(|| rig_tx.borrow().clone());
                 if let Err(why) = hub.guard.command(&mut commands, &cmd, rig.as_deref(), from) {
-                    queue(&hub, &out, json!({"type": "reply", "id": cmd.id(), "cmd": cmd.name(), "rig": rig, "ok": false,
-                        "error": why, "replies": []}).to_string());
+                    queue(
+                        &hub,
+                        &out,
+                        json!({"type": "reply", "id": cmd.id(), "cmd": cmd.name(), "rig": rig, "ok": false,
+                        "error": why, "replies": []})
+                        .to_string(),
+                    );
                     continue;
                 }
                 let Ok(permit) = in_flight.clone().try_acquire_owned() else {

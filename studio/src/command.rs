@@ -164,9 +164,7 @@ fn check(cmd: &Command) -> Result<(), String> {
 /// reply message for the page: `{"type":"reply","id","cmd","rig","ok","error","replies":[{"key","ok","body"}]}`.
 pub async fn execute(hub: &Arc<Hub>, cmd: &Command, browser_rig: Option<&str>) -> Value {
     let rig = cmd.rig().or(browser_rig).map(str::to_string);
-    let reply = |ok: bool, error: Option<String>, replies: Vec<Value>, rig: Option<&str>| {
-        json!({"type": "reply", "id": cmd.id(), "cmd": cmd.name(), "rig": rig, "ok": ok, "error": error, "replies": replies})
-    };
+    let reply = |ok: bool, error: Option<String>, replies: Vec<Value>, rig: Option<&str>| json!({"type": "reply", "id": cmd.id(), "cmd": cmd.name(), "rig": rig, "ok": ok, "error": error, "replies": replies});
     let Some(rig) = rig else {
         return reply(false, Some("no rig selected (none publishes yet)".into()), vec![], None);
     };
@@ -182,8 +180,12 @@ pub async fn execute(hub: &Arc<Hub>, cmd: &Command, browser_rig: Option<&str>) -
             };
             if names.is_empty() {
                 let (_, all) = hub.processors(&rig);
-                return reply(false, Some(format!(
-                    "no processor publishes {} (processors answering status: {all:?})", keys::pose(&rig))), vec![], Some(&rig));
+                return reply(
+                    false,
+                    Some(format!("no processor publishes {} (processors answering status: {all:?})", keys::pose(&rig))),
+                    vec![],
+                    Some(&rig),
+                );
             }
             let s = seconds.unwrap_or(3.0);
             (names.iter().map(|n| keys::processor_control(&prefix, n)).collect(), format!("tpose {s}"))
@@ -195,7 +197,12 @@ pub async fn execute(hub: &Arc<Hub>, cmd: &Command, browser_rig: Option<&str>) -
                 None => hub.recorders(&rig),
             };
             if names.is_empty() {
-                return reply(false, Some(format!("no recorder of rig {rig:?} answers on {}", keys::recorder_status(&rig, "*"))), vec![], Some(&rig));
+                return reply(
+                    false,
+                    Some(format!("no recorder of rig {rig:?} answers on {}", keys::recorder_status(&rig, "*"))),
+                    vec![],
+                    Some(&rig),
+                );
             }
             let payload = match cmd {
                 Command::RecordStart { session, .. } => format!("start {session}"),
@@ -237,10 +244,10 @@ pub async fn execute(hub: &Arc<Hub>, cmd: &Command, browser_rig: Option<&str>) -
             replies.push(json!({"key": key, "ok": ok, "body": body}));
         }
     }
-    let error = (!doubled.is_empty()).then(|| {
-        format!("{} (one name, one node): refusing to treat either answer as the node's; stop the duplicate", doubled.join("; "))
-    });
-    let error = error.or_else(|| (!missing.is_empty()).then(|| format!("no answer within {:?} on {}", hub.config.command_timeout, missing.join(", "))));
+    let error = (!doubled.is_empty())
+        .then(|| format!("{} (one name, one node): refusing to treat either answer as the node's; stop the duplicate", doubled.join("; ")));
+    let error = error
+        .or_else(|| (!missing.is_empty()).then(|| format!("no answer within {:?} on {}", hub.config.command_timeout, missing.join(", "))));
     let error = error.or_else(|| {
         (!all_ok).then(|| {
             replies

@@ -837,11 +837,8 @@ pub struct Answer {
 /// `cap` bytes is not copied: its bytes become `cap + 1` spaces, which every parser here refuses
 /// as oversized.
 pub async fn query_all(session: &zenoh::Session, key: &str, payload: Option<&str>, timeout: Duration, cap: usize) -> Vec<Answer> {
-    let mut get = session
-        .get(key)
-        .target(zenoh::query::QueryTarget::All)
-        .consolidation(zenoh::query::ConsolidationMode::None)
-        .timeout(timeout);
+    let mut get =
+        session.get(key).target(zenoh::query::QueryTarget::All).consolidation(zenoh::query::ConsolidationMode::None).timeout(timeout);
     if let Some(p) = payload {
         get = get.payload(p.to_string());
     }

@@ -85,7 +85,9 @@ impl StudioConfig {
 /// Why the configuration cannot run.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("--listen {0}: a non-loopback address needs an access token (one is generated unless --token-file or MOCAP_STUDIO_TOKEN gives one)")]
+    #[error(
+        "--listen {0}: a non-loopback address needs an access token (one is generated unless --token-file or MOCAP_STUDIO_TOKEN gives one)"
+    )]
     NoToken(SocketAddr),
     #[error("access token: {0}")]
     BadToken(String),
@@ -136,9 +138,8 @@ impl Running {
 pub async fn start(config: StudioConfig, session: zenoh::Session, shutdown: CancellationToken) -> anyhow::Result<Running> {
     config.validate()?;
     let tls = config.tls.as_ref().map(server::load_tls).transpose().map_err(ConfigError::from)?;
-    let listener = tokio::net::TcpListener::bind(config.listen)
-        .await
-        .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;
+    let listener =
+        tokio::net::TcpListener::bind(config.listen).await.map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;
     let addr = listener.local_addr()?;
     let hub = Hub::new(config, session, addr, shutdown.clone());
     hub::start_feeds(&hub).await?;
@@ -163,7 +164,10 @@ pub async fn run(config: StudioConfig, session: zenoh::Session, shutdown: Cancel
         );
     }
     if running.addr.ip().is_unspecified() {
-        println!("mocap-studio: listening on every interface; from another machine use this host's address instead of {}", running.addr.ip());
+        println!(
+            "mocap-studio: listening on every interface; from another machine use this host's address instead of {}",
+            running.addr.ip()
+        );
     }
     tracing::info!("mocap-studio listening on {}", running.addr);
     shutdown.cancelled().await;

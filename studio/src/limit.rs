@@ -310,7 +310,10 @@ impl Guard {
         let refuse = |why: String| {
             let n = self.count(|r| r.commands += 1).commands;
             if let Some(more) = self.warn_commands.admit() {
-                tracing::warn!("command refused by the rate limit from {}: {why} ({n} refused so far, +{more} since the last such warning)", addr_key(from));
+                tracing::warn!(
+                    "command refused by the rate limit from {}: {why} ({n} refused so far, +{more} since the last such warning)",
+                    addr_key(from)
+                );
             }
             Err(why)
         };
@@ -433,7 +436,13 @@ mod tests {
 
     #[test]
     fn a_connection_and_everyone_have_their_own_rates() {
-        let limits = Limits { command_burst: 2.0, commands_per_s: 0.001, global_command_burst: 3.0, global_commands_per_s: 0.001, ..Limits::default() };
+        let limits = Limits {
+            command_burst: 2.0,
+            commands_per_s: 0.001,
+            global_command_burst: 3.0,
+            global_commands_per_s: 0.001,
+            ..Limits::default()
+        };
         let g = Guard::new(limits.clone());
         let stop = Command::RecordStop { id: None, rig: None, recorder: None };
         let from = ip("127.0.0.1");

@@ -56,9 +56,9 @@ fn split_listen(values: Vec<String>) -> anyhow::Result<(Option<SocketAddr>, Vec<
         if v.contains('/') {
             zenoh.push(v);
         } else {
-            let a: SocketAddr = v
-                .parse()
-                .with_context(|| format!("--listen {v:?}: not ADDR:PORT (e.g. 127.0.0.1:8080, 0.0.0.0:8080, [::1]:8080) nor a Zenoh endpoint (tcp/…)"))?;
+            let a: SocketAddr = v.parse().with_context(|| {
+                format!("--listen {v:?}: not ADDR:PORT (e.g. 127.0.0.1:8080, 0.0.0.0:8080, [::1]:8080) nor a Zenoh endpoint (tcp/…)")
+            })?;
             anyhow::ensure!(http.replace(a).is_none(), "--listen: give one HTTP address ADDR:PORT");
         }
     }
@@ -84,7 +84,11 @@ fn warn_if_readable_by_others(f: &std::path::Path) {
     use std::os::unix::fs::PermissionsExt;
     if let Ok(m) = std::fs::metadata(f) {
         if m.permissions().mode() & 0o077 != 0 {
-            tracing::warn!("--token-file {}: readable by other users (mode {:o}); chmod 600 it", f.display(), m.permissions().mode() & 0o777);
+            tracing::warn!(
+                "--token-file {}: readable by other users (mode {:o}); chmod 600 it",
+                f.display(),
+                m.permissions().mode() & 0o777
+            );
         }
     }
 }

@@ -55,8 +55,8 @@ pub fn load_tls(files: &TlsFiles) -> Result<Arc<rustls::ServerConfig>, TlsError>
         return Err(TlsError::Cert(files.cert.clone(), "no certificate in it (expected -----BEGIN CERTIFICATE-----)".into()));
     }
     let key_pem = read(&files.key).map_err(|e| TlsError::Key(files.key.clone(), e))?;
-    let key = PrivateKeyDer::from_pem_slice(&key_pem)
-        .map_err(|e| TlsError::Key(files.key.clone(), format!("no PEM private key in it: {e}")))?;
+    let key =
+        PrivateKeyDer::from_pem_slice(&key_pem).map_err(|e| TlsError::Key(files.key.clone(), format!("no PEM private key in it: {e}")))?;
     // ring, not aws-lc-rs: zenoh's TLS already builds ring, and aws-lc-rs needs cmake and a C build.
     // Its provider lacks post-quantum key exchange, which a LAN control page can do without.
     #[allow(deprecated)]

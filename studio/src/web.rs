@@ -426,8 +426,15 @@ mod tests {
         assert_ne!(t, generate_token().unwrap());
         assert!(check_token_text("short").is_err());
         assert!(check_token_text("with space and long enough").is_err());
-        for weak in ["aaaaaaaaaaaaaaaaaaaa", "abcdefghijklmnopqrstuvwxyz", "0123456789012345678901234", "abababababababababababab",
-                     "passwordpassword", "mocapmocapmocap1", "abcdefghABCDEFGH0123"] {
+        for weak in [
+            "aaaaaaaaaaaaaaaaaaaa",
+            "abcdefghijklmnopqrstuvwxyz",
+            "0123456789012345678901234",
+            "abababababababababababab",
+            "passwordpassword",
+            "mocapmocapmocap1",
+            "abcdefghABCDEFGH0123",
+        ] {
             assert!(check_token_text(weak).unwrap_err().contains("too easy to guess"), "{weak}");
         }
         for strong in ["Zq3-vT9_kLp2xWm8RbN4", "k2J9xQ7mWv3Lp8Zt5Rn1Yb6c"] {

@@ -356,7 +356,12 @@ async fn without_a_processor_the_units_own_orientations_and_the_panel_follow_the
             tick.tick().await;
             let a = (90.0f64 * 0.02 * seq as f64).to_radians();
             let sample = SouSample {
-                format: WIRE_VERSION, sou: "N1".into(), epoch: 5, seq, t_us: 1_000_000 + seq * 20_000, device: None,
+                format: WIRE_VERSION,
+                sou: "N1".into(),
+                epoch: 5,
+                seq,
+                t_us: 1_000_000 + seq * 20_000,
+                device: None,
                 nodes: [Some(Orientation::Quat { w: (a / 2.0).cos(), x: 0.0, y: 0.0, z: (a / 2.0).sin() }), None],
             };
             if !(10..20).contains(&seq) {
@@ -497,7 +502,10 @@ fn assert_security_headers(what: &str, response: &str) {
     let header = |name: &str| head.lines().find_map(|l| l.strip_prefix(&format!("{name}: ")).map(str::to_string));
     let csp = header("content-security-policy").unwrap_or_else(|| panic!("{what}: no CSP in\n{head}"));
     assert!(!csp.contains("unsafe-inline") && !csp.contains("unsafe-eval"), "{what}: {csp}");
-    assert!(csp.contains("script-src 'self'") && csp.contains("frame-ancestors 'none'") && csp.contains("default-src 'none'"), "{what}: {csp}");
+    assert!(
+        csp.contains("script-src 'self'") && csp.contains("frame-ancestors 'none'") && csp.contains("default-src 'none'"),
+        "{what}: {csp}"
+    );
     assert_eq!(header("x-frame-options").as_deref(), Some("deny"), "{what}");
     assert_eq!(header("referrer-policy").as_deref(), Some("no-referrer"), "{what}");
     assert_eq!(header("x-content-type-options").as_deref(), Some("nosniff"), "{what}");
@@ -578,7 +586,11 @@ async fn http_get_from(src: &str, addr: SocketAddr, path: &str, headers: &[(&str
 }
 
 /// A hostile node: a queryable on `key` answering every query with `body`; counts the queries.
-async fn answer(session: &zenoh::Session, key: String, body: String) -> (zenoh::query::Queryable<()>, std::sync::Arc<std::sync::atomic::AtomicU32>) {
+async fn answer(
+    session: &zenoh::Session,
+    key: String,
+    body: String,
+) -> (zenoh::query::Queryable<()>, std::sync::Arc<std::sync::atomic::AtomicU32>) {
     let n = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
     let n2 = n.clone();
     let q = session
@@ -613,13 +625,30 @@ async fn hostile_status_replies_are_parsed_bounded_and_never_steer_a_command() {
     let _b = answer(z, keys::bridge_status(rig), bridge.to_string()).await;
     let _wild = answer(z, keys::recorder_status(rig, "evil"), r#"{"ok":true,"recorder":"*","recording":true}"#.into()).await;
     let _liar = answer(z, keys::recorder_status(rig, "liar"), r#"{"ok":true,"recorder":"victim","recording":true}"#.into()).await;
-    let _rec2 = answer(z, keys::recorder_status(rig, "rec2"), serde_json::json!({"ok": true, "recorder": "rec2", "recording": true,
+    let _rec2 = answer(
+        z,
+        keys::recorder_status(rig, "rec2"),
+        serde_json::json!({"ok": true, "recorder": "rec2", "recording": true,
         "session": "<svg onload=alert(5)>", "start_us": now, "annotations": "<img src=x onerror=alert(6)>",
-        "streams": [{"received": "<b>7</b>", "lost": 1}, {"received": 10}]}).to_string()).await;
+        "streams": [{"received": "<b>7</b>", "lost": 1}, {"received": 10}]})
+        .to_string(),
+    )
+    .await;
     let _bad = answer(z, keys::processor_status(&keys::rig_prefix(rig), "broken"), "<html>not json".into()).await;
-    let _big = answer(z, keys::processor_status(&keys::rig_prefix(rig), "big"), format!("{{\"name\":\"big\",\"pad\":\"{}\"}}", "x".repeat(300_000))).await;
-    let _p1 = answer(z, keys::processor_status(&keys::rig_prefix(rig), "p1"), serde_json::json!({"ok": true, "name": "p1",
-        "output": keys::rig_prefix(rig), "frames": "<img src=x onerror=alert(8)>", "calibrated": true}).to_string()).await;
+    let _big = answer(
+        z,
+        keys::processor_status(&keys::rig_prefix(rig), "big"),
+        format!("{{\"name\":\"big\",\"pad\":\"{}\"}}", "x".repeat(300_000)),
+    )
+    .await;
+    let _p1 = answer(
+        z,
+        keys::processor_status(&keys::rig_prefix(rig), "p1"),
+        serde_json::json!({"ok": true, "name": "p1",
+        "output": keys::rig_prefix(rig), "frames": "<img src=x onerror=alert(8)>", "calibrated": true})
+        .to_string(),
+    )
+    .await;
     // Recorders that never answered status, and a wildcard server: none may ever get a command.
     let (_v, victim) = answer(z, keys::recorder_control(rig, "victim"), r#"{"ok":true}"#.into()).await;
     let (_e, evil_control) = answer(z, keys::recorder_control(rig, "evil"), r#"{"ok":true}"#.into()).await;
@@ -664,7 +693,12 @@ async fn hostile_status_replies_are_parsed_bounded_and_never_steer_a_command() {
     assert_eq!(n0["port"]["last_error"], Value::Null, "a 5000-character text is dropped");
     assert_eq!(n0["sensors"][0]["fusion"]["clipped_acc"], Value::Null);
     assert_eq!(n0["sensors"][0]["fusion"]["clipped_gyr"], 2);
-    let malformed: Vec<String> = p["malformed"].as_array().unwrap().iter().map(|m| format!("{}: {}", m["key"].as_str().unwrap(), m["error"].as_str().unwrap())).collect();
+    let malformed: Vec<String> = p["malformed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| format!("{}: {}", m["key"].as_str().unwrap(), m["error"].as_str().unwrap()))
+        .collect();
     let has = |what: &str| malformed.iter().any(|m| m.contains(what));
     assert!(has("recorder \"*\""), "{malformed:#?}");
     assert!(has("names \"victim\", but nothing answers on mocap/ws10/recorder/victim/status"), "{malformed:#?}");
@@ -873,7 +907,12 @@ async fn rigs_exist_only_while_a_bridge_announces_them() {
     // Samples whose SOU is not their key's, or no id, are dropped.
     let sou = z.declare_publisher(keys::sou("ws13", "N4")).await.unwrap();
     let sample = |id: &str| mocap_wire::SouSample {
-        format: WIRE_VERSION, sou: id.into(), epoch: 1, seq: 1, t_us: 1, device: None,
+        format: WIRE_VERSION,
+        sou: id.into(),
+        epoch: 1,
+        seq: 1,
+        t_us: 1,
+        device: None,
         nodes: [Some(mocap_wire::Orientation::Quat { w: 1.0, x: 0.0, y: 0.0, z: 0.0 }), None],
     };
     sou.put(encode(&sample("N5"))).await.unwrap();
@@ -882,7 +921,12 @@ async fn rigs_exist_only_while_a_bridge_announces_them() {
 }
 
 /// One HTTP/1.1 GET over any stream (plain or TLS); the whole response as text.
-async fn get_over<S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin>(mut io: S, host: &str, path: &str, headers: &[(&str, &str)]) -> (u16, String) {
+async fn get_over<S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin>(
+    mut io: S,
+    host: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+) -> (u16, String) {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let mut req = format!("GET {path} HTTP/1.1\r\nConnection: close\r\nHost: {host}\r\n");
     for (k, v) in headers {
@@ -942,7 +986,10 @@ async fn https_with_a_real_certificate() {
     assert_eq!(code, 303, "{text}");
     let cookie = text.lines().find_map(|l| l.strip_prefix("set-cookie: ")).expect("a cookie").to_string();
     assert!(cookie.starts_with(&format!("__Host-mocap_studio_{}=", s.addr.port())) && cookie.contains("; Secure"), "{cookie}");
-    assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict") && cookie.contains("Path=/") && !cookie.contains("Domain"), "{cookie}");
+    assert!(
+        cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict") && cookie.contains("Path=/") && !cookie.contains("Domain"),
+        "{cookie}"
+    );
     let pair = cookie.split(';').next().unwrap().to_string();
     let (code, _) = get_over(tls(trusted.clone()).await.unwrap(), &host, "/app.js", &[("Cookie", &pair)]).await;
     assert_eq!(code, 200);

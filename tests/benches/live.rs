@@ -79,7 +79,11 @@ async fn run(delay: &str, seconds: u64) {
     }
     let (offset, rtt) = offset.expect("bridge status");
     let total = seconds + 8;
-    let mut sim = Proc::start("sou-sim", &["--count", "6", "--format", "v3", "--dir", d.to_str().unwrap(), "--duration", &total.to_string(), "--boot", "0.2"], d);
+    let mut sim = Proc::start(
+        "sou-sim",
+        &["--count", "6", "--format", "v3", "--dir", d.to_str().unwrap(), "--duration", &total.to_string(), "--boot", "0.2"],
+        d,
+    );
     let started = unix_us();
     let t = Instant::now();
     let (ok, _) = sim.wait_output(Duration::from_secs(total + 30));
@@ -88,13 +92,8 @@ async fn run(delay: &str, seconds: u64) {
     let status = query_json(&session, &st_key, None).await.unwrap_or_default();
     // After the T-pose and the automatic delay's warm-up (8 s), until the units stop.
     let from = started as f64 + 8e6 + offset;
-    let mut lat: Vec<f64> = poses
-        .lock()
-        .unwrap()
-        .iter()
-        .filter(|(_, t)| *t as f64 > from)
-        .map(|(rx, t)| *rx as f64 + offset - *t as f64)
-        .collect();
+    let mut lat: Vec<f64> =
+        poses.lock().unwrap().iter().filter(|(_, t)| *t as f64 > from).map(|(rx, t)| *rx as f64 + offset - *t as f64).collect();
     // p99 per 5 s of the units' time: how the automatic delay settles.
     let windows: Vec<String> = {
         let all = poses.lock().unwrap().clone();

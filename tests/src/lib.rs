@@ -216,7 +216,12 @@ pub async fn history<T: mocap_wire::Payload>(session: &zenoh::Session, key: &str
     loop {
         let sel = format!("{key}?epoch={epoch};from={from};to={to}");
         // Every reply is on the one key: without this, Zenoh keeps only the last (the page's summary).
-        let replies = session.get(sel).consolidation(zenoh::query::ConsolidationMode::None).timeout(Duration::from_secs(30)).await.expect("history query");
+        let replies = session
+            .get(sel)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(Duration::from_secs(30))
+            .await
+            .expect("history query");
         let mut next = None;
         while let Ok(r) = replies.recv_async().await {
             let Ok(s) = r.result() else { panic!("history error reply on {key}") };
@@ -371,8 +376,28 @@ impl NetPair {
             if percent >= 100 {
                 sh(&["ip", "netns", "exec", ns, "nft", "add", "rule", "inet", "mocaploss", "out", "oifname", "!=", "lo", "drop"]);
             } else {
-                sh(&["ip", "netns", "exec", ns, "nft", "add", "rule", "inet", "mocaploss", "out", "oifname", "!=", "lo",
-                     "numgen", "random", "mod", "100", "<", &percent.to_string(), "drop"]);
+                sh(&[
+                    "ip",
+                    "netns",
+                    "exec",
+                    ns,
+                    "nft",
+                    "add",
+                    "rule",
+                    "inet",
+                    "mocaploss",
+                    "out",
+                    "oifname",
+                    "!=",
+                    "lo",
+                    "numgen",
+                    "random",
+                    "mod",
+                    "100",
+                    "<",
+                    &percent.to_string(),
+                    "drop",
+                ]);
             }
         }
     }

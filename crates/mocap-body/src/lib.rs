@@ -205,8 +205,7 @@ impl Body {
 
     /// Parses and validates a body description; `origin` names it in errors.
     pub fn from_json_str(text: &str, origin: &str) -> Result<Body, BodyError> {
-        let file: BodyFile =
-            serde_json::from_str(text).map_err(|source| BodyError::Json { origin: origin.into(), source })?;
+        let file: BodyFile = serde_json::from_str(text).map_err(|source| BodyError::Json { origin: origin.into(), source })?;
         let body = Body::new(file.name, file.description, file.nodes, origin)?;
         match file.joints {
             Some(specs) => body.with_joints(&specs, origin),
@@ -238,17 +237,30 @@ impl Body {
             let kind = match (spec.kind.as_str(), spec.axis, spec.axes) {
                 ("hinge", Some(axis), None) => JointKind::Hinge { axis: unit("hinge axis", axis)? },
                 ("hinge", None, None) => return Err(err(&spec.node, "a hinge needs an \"axis\" (body frame, T-pose)".into())),
-                ("hinge", _, Some(_)) => return Err(err(&spec.node, "a hinge has one \"axis\", not \"axes\" (or make it a hinge2)".into())),
+                ("hinge", _, Some(_)) => {
+                    return Err(err(&spec.node, "a hinge has one \"axis\", not \"axes\" (or make it a hinge2)".into()))
+                }
                 ("hinge2", None, Some([a, b])) => {
                     let (a, b) = (unit("hinge2 parent axis", a)?, unit("hinge2 child axis", b)?);
                     let dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
                     let off = 90.0 - dot.clamp(-1.0, 1.0).acos().to_degrees();
                     if off.abs() > HINGE2_PERPENDICULAR_TOLERANCE_DEG {
-                        return Err(err(&spec.node, format!("hinge2 axes {a:?} and {b:?} are {:.1}° from perpendicular (at most {HINGE2_PERPENDICULAR_TOLERANCE_DEG}°)", off.abs())));
+                        return Err(err(
+                            &spec.node,
+                            format!(
+                                "hinge2 axes {a:?} and {b:?} are {:.1}° from perpendicular (at most {HINGE2_PERPENDICULAR_TOLERANCE_DEG}°)",
+                                off.abs()
+                            ),
+                        ));
                     }
                     JointKind::Hinge2 { axes: [a, b] }
                 }
-                ("hinge2", _, _) => return Err(err(&spec.node, "a hinge2 needs \"axes\": [[parent axis], [child axis]] (body frame, T-pose) and no \"axis\"".into())),
+                ("hinge2", _, _) => {
+                    return Err(err(
+                        &spec.node,
+                        "a hinge2 needs \"axes\": [[parent axis], [child axis]] (body frame, T-pose) and no \"axis\"".into(),
+                    ))
+                }
                 ("ball", None, None) => JointKind::Ball,
                 ("ball", _, _) => return Err(err(&spec.node, "a ball joint has no axis; give none, or make it a hinge".into())),
                 (other, _, _) => return Err(err(&spec.node, format!("unknown type {other:?} (hinge, hinge2 or ball)"))),
@@ -533,13 +545,7 @@ mod tests {
         let again = Body::from_json_str(&b.to_json().to_string(), "meta").unwrap();
         assert_eq!(again.constrained_joints(), b.constrained_joints());
         let hinges: Vec<(String, [f64; 3])> = b.hinges().into_iter().map(|(i, a)| (b.nodes()[i].segment.clone(), a)).collect();
-        assert_eq!(
-            hinges,
-            vec![
-                ("right_shank".to_string(), [0.0, 1.0, 0.0]),
-                ("left_shank".to_string(), [0.0, 1.0, 0.0]),
-            ]
-        );
+        assert_eq!(hinges, vec![("right_shank".to_string(), [0.0, 1.0, 0.0]), ("left_shank".to_string(), [0.0, 1.0, 0.0]),]);
         assert!(b.joint(0).is_none(), "the anchor has no joint");
         for i in 1..b.nodes().len() {
             assert!(b.joint(i).is_some(), "{}", b.nodes()[i].id);
@@ -559,7 +565,11 @@ mod tests {
 
     #[test]
     fn bodies_without_joints_load_and_say_so() {
-        let b = Body::from_json_str(r#"{"name":"x","nodes":[{"id":"A0_0","parent":null,"segment":"s","offset":[0,0,0],"direction":[0,0,1],"length":1}]}"#, "x.json").unwrap();
+        let b = Body::from_json_str(
+            r#"{"name":"x","nodes":[{"id":"A0_0","parent":null,"segment":"s","offset":[0,0,0],"direction":[0,0,1],"length":1}]}"#,
+            "x.json",
+        )
+        .unwrap();
         assert!(!b.has_joints() && b.hinges().is_empty());
         assert_eq!(b.joints_note(), Some("no joints: no heading correction possible"));
         assert!(b.to_json().get("joints").is_none());
@@ -571,7 +581,10 @@ mod tests {
             {"id":"A0_1","parent":"A0_0","segment":"t","offset":[0,0,1],"direction":[0,0,1],"length":1},
             {"id":"A1_0","parent":"A0_1","segment":"u","offset":[0,0,1],"direction":[0,0,1],"length":1}]"#;
         let load = |joints: &str| Body::from_json_str(&format!(r#"{{"name":"x",{nodes},"joints":[{joints}]}}"#), "dog.json");
-        assert!(load(r#"{"node":"A0_1","type":"ball"},{"node":"A1_0","type":"hinge","axis":[0,2,0]}"#).unwrap().hinges() == vec![(2, [0.0, 1.0, 0.0])]);
+        assert!(
+            load(r#"{"node":"A0_1","type":"ball"},{"node":"A1_0","type":"hinge","axis":[0,2,0]}"#).unwrap().hinges()
+                == vec![(2, [0.0, 1.0, 0.0])]
+        );
         let err = |joints: &str| load(joints).unwrap_err().to_string();
         let e = err(r#"{"node":"A0_1","type":"ball"}"#);
         assert!(e.contains("dog.json") && e.contains("\"A1_0\"") && e.contains("missing"), "{e}");

@@ -185,7 +185,37 @@ mod tests {
 
     #[test]
     fn two_decimals_match_the_formatter_at_the_edges() {
-        let mut edges = vec![0.0, -0.0, 0.001, -0.001, 0.004999, -0.005, 0.005, 0.125, 0.375, -0.625, 1.005, 2.675, 179.995, -179.995, 359.999, 999_999.994, 999_999.996, 1e6, 1e7, 1e300, -1e300, f64::MIN_POSITIVE, -f64::MIN_POSITIVE, f64::NAN, -f64::NAN, f64::INFINITY, f64::NEG_INFINITY, f64::MAX, f64::MIN];
+        let mut edges = vec![
+            0.0,
+            -0.0,
+            0.001,
+            -0.001,
+            0.004999,
+            -0.005,
+            0.005,
+            0.125,
+            0.375,
+            -0.625,
+            1.005,
+            2.675,
+            179.995,
+            -179.995,
+            359.999,
+            999_999.994,
+            999_999.996,
+            1e6,
+            1e7,
+            1e300,
+            -1e300,
+            f64::MIN_POSITIVE,
+            -f64::MIN_POSITIVE,
+            f64::NAN,
+            -f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::MAX,
+            f64::MIN,
+        ];
         // Every exact tie and its neighbours on a grid of representable halves.
         for k in -4000..4000 {
             let x = k as f64 / 8.0 + 0.005;
@@ -234,11 +264,7 @@ mod tests {
     fn order_is_zyx_not_xyz() {
         let e = EulerZyx { yaw: 40.0, pitch: 20.0, roll: 10.0 };
         let q = from_euler_zyx(e);
-        let manual = UnitQuaternion::from_euler_angles(
-            e.roll.to_radians(),
-            e.pitch.to_radians(),
-            e.yaw.to_radians(),
-        ); // nalgebra: roll, then pitch, then yaw about fixed axes == Rz·Ry·Rx
+        let manual = UnitQuaternion::from_euler_angles(e.roll.to_radians(), e.pitch.to_radians(), e.yaw.to_radians()); // nalgebra: roll, then pitch, then yaw about fixed axes == Rz·Ry·Rx
         assert!(q.angle_to(&manual) < 1e-12);
     }
 

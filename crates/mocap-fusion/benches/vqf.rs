@@ -17,8 +17,8 @@ use std::time::Instant;
 
 use mocap_fusion::metrics::rmse_deg;
 use mocap_fusion::{
-    fuse, fuse_vqf, offline_vqf_fixed, read_columns, FuseOptions, ImuSynth, InitOrientation,
-    Madgwick, MagInput, Mode, Quat, SamplePeriods, SynthConfig, Vec3, Vqf, VqfOptions,
+    fuse, fuse_vqf, offline_vqf_fixed, read_columns, FuseOptions, ImuSynth, InitOrientation, Madgwick, MagInput, Mode, Quat, SamplePeriods,
+    SynthConfig, Vec3, Vqf, VqfOptions,
 };
 
 type Rec = (Vec<Vec3<f64>>, Vec<Vec3<f64>>, Vec<Vec3<f64>>);
@@ -26,20 +26,11 @@ type Rec = (Vec<Vec3<f64>>, Vec<Vec3<f64>>, Vec<Vec3<f64>>);
 fn recording(n: usize, hz: f64) -> Rec {
     let mut syn = ImuSynth::new(SynthConfig::mpu9250(), 11);
     let truth = |t: f64| {
-        let s = if (t % 12.0) < 8.0 {
-            t
-        } else {
-            8.0 * (t / 12.0).floor() + 8.0
-        };
-        Quat::from_axis_angle([0.0, 0.0, 1.0], 1.5 * (0.3 * s).sin())
-            * Quat::from_axis_angle([0.0, 1.0, 0.0], 0.8 * (0.5 * s).sin())
+        let s = if (t % 12.0) < 8.0 { t } else { 8.0 * (t / 12.0).floor() + 8.0 };
+        Quat::from_axis_angle([0.0, 0.0, 1.0], 1.5 * (0.3 * s).sin()) * Quat::from_axis_angle([0.0, 1.0, 0.0], 0.8 * (0.5 * s).sin())
     };
     let dt = 1.0 / hz;
-    let (mut g, mut a, mut m) = (
-        Vec::with_capacity(n),
-        Vec::with_capacity(n),
-        Vec::with_capacity(n),
-    );
+    let (mut g, mut a, mut m) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
     let mut q_prev = truth(0.0);
     for i in 1..=n {
         let q = truth(i as f64 * dt);
@@ -106,11 +97,7 @@ fn update_bench() {
         "VQF 9D, magnetometer on every other sample (AK8963 at 100 Hz)",
         ns_per(RUNS, N, |i| {
             let j = i % k;
-            let mag = if i % 2 == 0 {
-                MagInput::Fresh(m[j])
-            } else {
-                MagInput::None
-            };
+            let mag = if i % 2 == 0 { MagInput::Fresh(m[j]) } else { MagInput::None };
             black_box(f.update(g[j], a[j], mag, Some(ts)));
             black_box(f.quaternion());
         }),
@@ -165,19 +152,9 @@ fn offline_bench() {
     }
     let (on, off) = (median(online), median(offline));
     println!("one hour at 200 Hz, 9D ({n} rows), median of 5:");
-    println!(
-        "  online  fuse_vqf           {:.3} s = {:.2} M rows/s",
-        on,
-        n as f64 / on / 1e6
-    );
-    println!(
-        "  offline offline_vqf_fixed  {:.3} s = {:.2} M rows/s ({:.1}× the online run)",
-        off,
-        n as f64 / off / 1e6,
-        off / on
-    );
+    println!("  online  fuse_vqf           {:.3} s = {:.2} M rows/s", on, n as f64 / on / 1e6);
+    println!("  offline offline_vqf_fixed  {:.3} s = {:.2} M rows/s ({:.1}× the online run)", off, n as f64 / off / 1e6, off / on);
 }
-
 
 fn accuracy(svg: Option<PathBuf>) {
     let Some(dir) = mocap_fusion::broad_dir() else {
@@ -194,64 +171,30 @@ fn accuracy(svg: Option<PathBuf>) {
     trials.sort();
     let rate = 2000.0 / 7.0;
     let names = [
-        "gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z", "opt_qw",
-        "opt_qx", "opt_qy", "opt_qz", "movement",
+        "gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z", "opt_qw", "opt_qx", "opt_qy", "opt_qz", "movement",
     ];
-    let enu = |q: &[[f64; 4]]| -> Vec<[f64; 4]> {
-        q.iter()
-            .map(|q| Quat::from(*q).nwu_to_enu().to_array())
-            .collect()
-    };
+    let enu = |q: &[[f64; 4]]| -> Vec<[f64; 4]> { q.iter().map(|q| Quat::from(*q).nwu_to_enu().to_array()).collect() };
     println!("| trial | Madgwick (x-io, β 0.12) | VQF | VQF offline |");
     println!("|---|---|---|---|");
     let mut rows = Vec::new();
     for t in &trials {
         let c = read_columns(dir.join(format!("{t}.csv.gz")), &names).unwrap();
         let n = c[0].len();
-        let v3 = |k: usize| -> Vec<[f64; 3]> {
-            (0..n)
-                .map(|i| [c[k][i], c[k + 1][i], c[k + 2][i]])
-                .collect()
-        };
+        let v3 = |k: usize| -> Vec<[f64; 3]> { (0..n).map(|i| [c[k][i], c[k + 1][i], c[k + 2][i]]).collect() };
         let (g, a, m) = (v3(0), v3(3), v3(6));
-        let truth: Vec<[f64; 4]> = (0..n)
-            .map(|i| [c[9][i], c[10][i], c[11][i], c[12][i]])
-            .collect();
+        let truth: Vec<[f64; 4]> = (0..n).map(|i| [c[9][i], c[10][i], c[11][i], c[12][i]]).collect();
         let mv: Vec<bool> = c[13].iter().map(|v| *v == 1.0).collect();
-        let mopts = FuseOptions::new(rate, 0.12)
-            .xio()
-            .init(InitOrientation::BroadAccMag);
-        let e_m = rmse_deg(
-            &enu(&fuse(&g, &a, Some(&m), &mopts).unwrap()),
-            &truth,
-            Some(&mv),
-        );
+        let mopts = FuseOptions::new(rate, 0.12).xio().init(InitOrientation::BroadAccMag);
+        let e_m = rmse_deg(&enu(&fuse(&g, &a, Some(&m), &mopts).unwrap()), &truth, Some(&mv));
         let vo = VqfOptions::new(rate);
-        let e_v = rmse_deg(
-            &enu(&fuse_vqf(&g, &a, Some(&m), &vo).unwrap().quat),
-            &truth,
-            Some(&mv),
-        );
-        let e_o = rmse_deg(
-            &enu(&offline_vqf_fixed(&g, &a, Some(&m), &vo).unwrap().quat),
-            &truth,
-            Some(&mv),
-        );
-        println!(
-            "| {t} | {:.2} | {:.2} | {:.2} |",
-            e_m.total_deg, e_v.total_deg, e_o.total_deg
-        );
+        let e_v = rmse_deg(&enu(&fuse_vqf(&g, &a, Some(&m), &vo).unwrap().quat), &truth, Some(&mv));
+        let e_o = rmse_deg(&enu(&offline_vqf_fixed(&g, &a, Some(&m), &vo).unwrap().quat), &truth, Some(&mv));
+        println!("| {t} | {:.2} | {:.2} | {:.2} |", e_m.total_deg, e_v.total_deg, e_o.total_deg);
         rows.push((t.clone(), [e_m.total_deg, e_v.total_deg, e_o.total_deg]));
     }
     let k = rows.len() as f64;
     let mean = [0, 1, 2].map(|j| rows.iter().map(|r| r.1[j]).sum::<f64>() / k);
-    println!(
-        "| **mean of {}** | **{:.2}** | **{:.2}** | **{:.2}** |",
-        rows.len(),
-        mean[0],
-        mean[1],
-        mean[2]
-    );
+    println!("| **mean of {}** | **{:.2}** | **{:.2}** | **{:.2}** |", rows.len(), mean[0], mean[1], mean[2]);
     if let Some(path) = svg {
         rows.push(("mean".to_string(), mean));
         std::fs::write(&path, bar_chart(&rows)).unwrap();
@@ -265,12 +208,7 @@ fn bar_chart(rows: &[(String, [f64; 3])]) -> String {
     let colours = ["#c0504d", "#4f81bd", "#9bbb59"];
     let (w, h) = (960.0, 470.0);
     let (left, right, top, bottom) = (96.0, 12.0, 48.0, 170.0);
-    let ymax = rows
-        .iter()
-        .flat_map(|r| r.1)
-        .fold(0.0f64, f64::max)
-        .ceil()
-        .max(1.0);
+    let ymax = rows.iter().flat_map(|r| r.1).fold(0.0f64, f64::max).ceil().max(1.0);
     let plot_w = w - left - right;
     let plot_h = h - top - bottom;
     let group = plot_w / rows.len() as f64;
@@ -284,10 +222,7 @@ fn bar_chart(rows: &[(String, [f64; 3])]) -> String {
     );
     for (i, (l, c)) in labels.iter().zip(colours).enumerate() {
         let x = left + i as f64 * 220.0;
-        s += &format!(
-            "<rect x=\"{x}\" y=\"28\" width=\"12\" height=\"12\" fill=\"{c}\"/><text x=\"{}\" y=\"38\">{l}</text>\n",
-            x + 16.0
-        );
+        s += &format!("<rect x=\"{x}\" y=\"28\" width=\"12\" height=\"12\" fill=\"{c}\"/><text x=\"{}\" y=\"38\">{l}</text>\n", x + 16.0);
     }
     let mut tick = 0.0;
     while tick <= ymax + 1e-9 {
@@ -314,10 +249,7 @@ fn bar_chart(rows: &[(String, [f64; 3])]) -> String {
             );
         }
         let cx = x0 + 1.5 * bar;
-        let label = name
-            .replacen("undisturbed_", "", 1)
-            .replacen("disturbed_", "disturbed: ", 1)
-            .replace('_', " ");
+        let label = name.replacen("undisturbed_", "", 1).replacen("disturbed_", "disturbed: ", 1).replace('_', " ");
         let weight = if name == "mean" { "bold" } else { "normal" };
         s += &format!(
             "<text transform=\"translate({cx:.1},{:.1}) rotate(-50)\" text-anchor=\"end\" font-weight=\"{weight}\">{label}</text>\n",
@@ -334,10 +266,7 @@ fn bar_chart(rows: &[(String, [f64; 3])]) -> String {
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args()
-        .skip(1)
-        .filter(|a| a != "--bench")
-        .collect();
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
     match args.first().map(String::as_str) {
         None | Some("update") => update_bench(),
         Some("offline") => offline_bench(),

@@ -32,11 +32,7 @@ impl<T: Real> ArduinoAngles<T> {
         let pitch = s.asin();
         let yaw = (q1 * q2 + q0 * q3).atan2(T::HALF - q2 * q2 - q3 * q3);
         let k = T::RAD_TO_DEG_ARDUINO;
-        ArduinoAngles {
-            roll: roll * k,
-            pitch: pitch * k,
-            yaw: yaw * k + T::from_f64(180.0),
-        }
+        ArduinoAngles { roll: roll * k, pitch: pitch * k, yaw: yaw * k + T::from_f64(180.0) }
     }
 
     /// The ZYX yaw without the library's +180°, in (−180, 180].
@@ -51,11 +47,7 @@ mod tests {
 
     #[test]
     fn matches_euler_definition() {
-        for (r, p, y) in [
-            (10.0f64, 20.0f64, 30.0f64),
-            (-170.0, 80.0, -100.0),
-            (45.0, -30.0, 179.0),
-        ] {
+        for (r, p, y) in [(10.0f64, 20.0f64, 30.0f64), (-170.0, 80.0, -100.0), (45.0, -30.0, 179.0)] {
             let q = Quat::from_euler_zyx(r.to_radians(), p.to_radians(), y.to_radians());
             let a = ArduinoAngles::from_quat(q);
             assert!((a.roll - r).abs() < 1e-4, "{a:?}");
@@ -74,15 +66,9 @@ mod tests {
         // (−90° about y: the x axis points up, ZYX pitch −90°.)
         let q = Quat::new(0.7072f32, 0.0, -0.7072, 0.0);
         let a = ArduinoAngles::from_quat(q);
-        assert!(
-            a.pitch.is_finite() && (a.pitch + 90.0).abs() < 1e-3,
-            "{a:?}"
-        );
+        assert!(a.pitch.is_finite() && (a.pitch + 90.0).abs() < 1e-3, "{a:?}");
         let a = ArduinoAngles::from_quat(-q.conj());
-        assert!(
-            a.pitch.is_finite() && (a.pitch - 90.0).abs() < 1e-3,
-            "{a:?}"
-        );
+        assert!(a.pitch.is_finite() && (a.pitch - 90.0).abs() < 1e-3, "{a:?}");
         // A positive rotation about z increases yaw (z up in NWU).
         let q = Quat::from_axis_angle([0.0f64, 0.0, 1.0], 0.5);
         assert!((ArduinoAngles::from_quat(q).yaw_signed() - 0.5f64.to_degrees()).abs() < 1e-4);

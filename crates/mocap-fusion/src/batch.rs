@@ -47,14 +47,7 @@ pub struct FuseOptions {
 
 impl FuseOptions {
     pub fn new(rate_hz: f64, beta: f64) -> Self {
-        FuseOptions {
-            rate_hz,
-            beta,
-            mode: Mode::Paper,
-            imu_only: false,
-            init: InitOrientation::AccMag,
-            max_dt: DEFAULT_MAX_DT,
-        }
+        FuseOptions { rate_hz, beta, mode: Mode::Paper, imu_only: false, init: InitOrientation::AccMag, max_dt: DEFAULT_MAX_DT }
     }
 
     pub fn xio(mut self) -> Self {
@@ -74,22 +67,13 @@ impl FuseOptions {
 
     fn validate(&self) -> Result<(), FuseError> {
         if !(self.rate_hz > 0.0 && self.rate_hz.is_finite()) {
-            return Err(FuseError::Options(format!(
-                "rate must be a positive number of Hz, got {}",
-                self.rate_hz
-            )));
+            return Err(FuseError::Options(format!("rate must be a positive number of Hz, got {}", self.rate_hz)));
         }
         if !(self.beta >= 0.0 && self.beta.is_finite()) {
-            return Err(FuseError::Options(format!(
-                "beta must be a finite number ≥ 0, got {}",
-                self.beta
-            )));
+            return Err(FuseError::Options(format!("beta must be a finite number ≥ 0, got {}", self.beta)));
         }
         if !(self.max_dt > 0.0) {
-            return Err(FuseError::Options(format!(
-                "max_dt must be > 0, got {}",
-                self.max_dt
-            )));
+            return Err(FuseError::Options(format!("max_dt must be > 0, got {}", self.max_dt)));
         }
         Ok(())
     }
@@ -131,32 +115,13 @@ impl FuseStats {
 #[derive(Debug)]
 pub enum FuseError {
     /// Opening or reading failed (including a corrupt gzip stream).
-    Io {
-        path: PathBuf,
-        line: Option<usize>,
-        source: io::Error,
-    },
+    Io { path: PathBuf, line: Option<usize>, source: io::Error },
     /// The header lacks a required column.
-    MissingColumn {
-        path: PathBuf,
-        column: String,
-        header: Vec<String>,
-    },
+    MissingColumn { path: PathBuf, column: String, header: Vec<String> },
     /// A data line has a different number of fields than the header.
-    FieldCount {
-        path: PathBuf,
-        line: usize,
-        expected: usize,
-        found: usize,
-    },
+    FieldCount { path: PathBuf, line: usize, expected: usize, found: usize },
     /// A field of a used column is not a number.
-    BadNumber {
-        path: PathBuf,
-        line: usize,
-        column: String,
-        field: usize,
-        text: String,
-    },
+    BadNumber { path: PathBuf, line: usize, column: String, field: usize, text: String },
     /// The file has no header line.
     Empty { path: PathBuf },
     /// A `.gz` file but the crate was built without gzip support.
@@ -170,66 +135,24 @@ pub enum FuseError {
 impl fmt::Display for FuseError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            FuseError::Io {
-                path,
-                line: Some(l),
-                source,
-            } => {
+            FuseError::Io { path, line: Some(l), source } => {
                 write!(f, "{}: line {}: read error: {}", path.display(), l, source)
             }
-            FuseError::Io {
-                path,
-                line: None,
-                source,
-            } => write!(f, "{}: {}", path.display(), source),
-            FuseError::MissingColumn {
-                path,
-                column,
-                header,
-            } => write!(
-                f,
-                "{}: line 1: missing column `{}` (header has: {})",
-                path.display(),
-                column,
-                header.join(",")
-            ),
-            FuseError::FieldCount {
-                path,
-                line,
-                expected,
-                found,
-            } => write!(
-                f,
-                "{}: line {}: expected {} fields (as in the header), found {}",
-                path.display(),
-                line,
-                expected,
-                found
-            ),
-            FuseError::BadNumber {
-                path,
-                line,
-                column,
-                field,
-                text,
-            } => write!(
-                f,
-                "{}: line {}, column `{}` (field {}): cannot parse {:?} as a number",
-                path.display(),
-                line,
-                column,
-                field,
-                text
-            ),
+            FuseError::Io { path, line: None, source } => write!(f, "{}: {}", path.display(), source),
+            FuseError::MissingColumn { path, column, header } => {
+                write!(f, "{}: line 1: missing column `{}` (header has: {})", path.display(), column, header.join(","))
+            }
+            FuseError::FieldCount { path, line, expected, found } => {
+                write!(f, "{}: line {}: expected {} fields (as in the header), found {}", path.display(), line, expected, found)
+            }
+            FuseError::BadNumber { path, line, column, field, text } => {
+                write!(f, "{}: line {}, column `{}` (field {}): cannot parse {:?} as a number", path.display(), line, column, field, text)
+            }
             FuseError::Empty { path } => {
                 write!(f, "{}: empty file (no header line)", path.display())
             }
             FuseError::GzipUnsupported { path } => {
-                write!(
-                    f,
-                    "{}: gzip input needs mocap-fusion's `csv` feature",
-                    path.display()
-                )
+                write!(f, "{}: gzip input needs mocap-fusion's `csv` feature", path.display())
             }
             FuseError::Options(m) => write!(f, "invalid options: {m}"),
             FuseError::Input(m) => write!(f, "invalid input: {m}"),
@@ -249,12 +172,7 @@ impl std::error::Error for FuseError {
 /// Runs the filter over a recording sampled at `opts.rate_hz` and returns the sensor → NWU
 /// quaternion (w first) after each row's update — one per input row. `mag` may be `None`
 /// (IMU updates only).
-pub fn fuse(
-    gyr: &[Vec3<f64>],
-    acc: &[Vec3<f64>],
-    mag: Option<&[Vec3<f64>]>,
-    opts: &FuseOptions,
-) -> Result<Vec<[f64; 4]>, FuseError> {
+pub fn fuse(gyr: &[Vec3<f64>], acc: &[Vec3<f64>], mag: Option<&[Vec3<f64>]>, opts: &FuseOptions) -> Result<Vec<[f64; 4]>, FuseError> {
     fuse_with_stats(gyr, acc, mag, opts).map(|(q, _)| q)
 }
 
@@ -267,19 +185,11 @@ pub fn fuse_with_stats(
 ) -> Result<(Vec<[f64; 4]>, FuseStats), FuseError> {
     opts.validate()?;
     if gyr.len() != acc.len() {
-        return Err(FuseError::Input(format!(
-            "{} gyro rows but {} accelerometer rows",
-            gyr.len(),
-            acc.len()
-        )));
+        return Err(FuseError::Input(format!("{} gyro rows but {} accelerometer rows", gyr.len(), acc.len())));
     }
     if let Some(m) = mag {
         if m.len() != gyr.len() {
-            return Err(FuseError::Input(format!(
-                "{} gyro rows but {} magnetometer rows",
-                gyr.len(),
-                m.len()
-            )));
+            return Err(FuseError::Input(format!("{} gyro rows but {} magnetometer rows", gyr.len(), m.len())));
         }
     }
     let mut stats = FuseStats::default();
@@ -314,17 +224,10 @@ pub fn fuse_with_stats(
     Ok((out, stats))
 }
 
-fn initial_orientation(
-    acc: &[Vec3<f64>],
-    mag: Option<&[Vec3<f64>]>,
-    init: InitOrientation,
-    stats: &mut FuseStats,
-) -> Quat<f64> {
+fn initial_orientation(acc: &[Vec3<f64>], mag: Option<&[Vec3<f64>]>, init: InitOrientation, stats: &mut FuseStats) -> Quat<f64> {
     let construct = match init {
         InitOrientation::Identity => return Quat::identity(),
-        InitOrientation::Given(q) => {
-            return Quat::from(q).normalized().unwrap_or_else(Quat::identity)
-        }
+        InitOrientation::Given(q) => return Quat::from(q).normalized().unwrap_or_else(Quat::identity),
         InitOrientation::AccMag => from_acc_mag::<f64>,
         InitOrientation::BroadAccMag => from_acc_mag_broad::<f64>,
     };
@@ -362,17 +265,9 @@ mod tests {
         assert_eq!(q.len(), 5);
         assert!(fuse(&g, &a[..4], None, &FuseOptions::new(100.0, 0.1)).is_err());
         assert!(fuse(&g, &a, Some(&m[..3]), &FuseOptions::new(100.0, 0.1)).is_err());
-        assert!(matches!(
-            fuse(&g, &a, None, &FuseOptions::new(0.0, 0.1)),
-            Err(FuseError::Options(_))
-        ));
-        assert!(matches!(
-            fuse(&g, &a, None, &FuseOptions::new(100.0, f64::NAN)),
-            Err(FuseError::Options(_))
-        ));
-        assert!(fuse(&[], &[], None, &FuseOptions::new(100.0, 0.1))
-            .unwrap()
-            .is_empty());
+        assert!(matches!(fuse(&g, &a, None, &FuseOptions::new(0.0, 0.1)), Err(FuseError::Options(_))));
+        assert!(matches!(fuse(&g, &a, None, &FuseOptions::new(100.0, f64::NAN)), Err(FuseError::Options(_))));
+        assert!(fuse(&[], &[], None, &FuseOptions::new(100.0, 0.1)).unwrap().is_empty());
     }
 
     #[test]

@@ -44,11 +44,7 @@ impl ImuLog {
 
 /// Opens a file for line reading, transparently decompressing gzip.
 pub fn open_text(path: &Path) -> Result<Box<dyn BufRead>, FuseError> {
-    let io_err = |e| FuseError::Io {
-        path: path.to_path_buf(),
-        line: None,
-        source: e,
-    };
+    let io_err = |e| FuseError::Io { path: path.to_path_buf(), line: None, source: e };
     let file = File::open(path).map_err(io_err)?;
     let mut r = BufReader::with_capacity(1 << 16, file);
     let is_gz = {
@@ -64,17 +60,12 @@ pub fn open_text(path: &Path) -> Result<Box<dyn BufRead>, FuseError> {
 
 #[cfg(feature = "csv")]
 fn gz_reader(r: BufReader<File>, _path: &Path) -> Result<Box<dyn BufRead>, FuseError> {
-    Ok(Box::new(BufReader::with_capacity(
-        1 << 16,
-        flate2::bufread::MultiGzDecoder::new(r),
-    )))
+    Ok(Box::new(BufReader::with_capacity(1 << 16, flate2::bufread::MultiGzDecoder::new(r))))
 }
 
 #[cfg(not(feature = "csv"))]
 fn gz_reader(_r: BufReader<File>, path: &Path) -> Result<Box<dyn BufRead>, FuseError> {
-    Err(FuseError::GzipUnsupported {
-        path: path.to_path_buf(),
-    })
+    Err(FuseError::GzipUnsupported { path: path.to_path_buf() })
 }
 
 /// Reads the named columns of a CSV file, all required. Returns one vector per name, in the
@@ -83,24 +74,14 @@ pub fn read_columns(path: impl AsRef<Path>, names: &[&str]) -> Result<Vec<Vec<f6
     let path = path.as_ref();
     let required = vec![true; names.len()];
     let cols = read_table(open_text(path)?, path, names, &required)?;
-    Ok(cols
-        .into_iter()
-        .map(|c| c.expect("required column"))
-        .collect())
+    Ok(cols.into_iter().map(|c| c.expect("required column")).collect())
 }
 
 /// [`read_columns`] from any reader; `source` is only used in error messages.
-pub fn read_columns_from<R: BufRead>(
-    reader: R,
-    source: impl AsRef<Path>,
-    names: &[&str],
-) -> Result<Vec<Vec<f64>>, FuseError> {
+pub fn read_columns_from<R: BufRead>(reader: R, source: impl AsRef<Path>, names: &[&str]) -> Result<Vec<Vec<f64>>, FuseError> {
     let required = vec![true; names.len()];
     let cols = read_table(reader, source.as_ref(), names, &required)?;
-    Ok(cols
-        .into_iter()
-        .map(|c| c.expect("required column"))
-        .collect())
+    Ok(cols.into_iter().map(|c| c.expect("required column")).collect())
 }
 
 /// Reads `gyr_*`, `acc_*` and `mag_*` columns. With `require_mag = false` the magnetometer
@@ -111,59 +92,30 @@ pub fn read_imu_csv(path: impl AsRef<Path>, require_mag: bool) -> Result<ImuLog,
 }
 
 /// [`read_imu_csv`] from any reader; `source` is only used in error messages.
-pub fn read_imu_from<R: BufRead>(
-    reader: R,
-    source: impl AsRef<Path>,
-    require_mag: bool,
-) -> Result<ImuLog, FuseError> {
-    let names: Vec<&str> = GYR_COLUMNS
-        .iter()
-        .chain(&ACC_COLUMNS)
-        .chain(&MAG_COLUMNS)
-        .copied()
-        .collect();
+pub fn read_imu_from<R: BufRead>(reader: R, source: impl AsRef<Path>, require_mag: bool) -> Result<ImuLog, FuseError> {
+    let names: Vec<&str> = GYR_COLUMNS.iter().chain(&ACC_COLUMNS).chain(&MAG_COLUMNS).copied().collect();
     let required: Vec<bool> = (0..9).map(|i| i < 6 || require_mag).collect();
     let cols = read_table(reader, source.as_ref(), &names, &required)?;
     let triple = |k: usize| -> Option<Vec<Vec3<f64>>> {
-        let (a, b, c) = (
-            cols[k].as_ref()?,
-            cols[k + 1].as_ref()?,
-            cols[k + 2].as_ref()?,
-        );
+        let (a, b, c) = (cols[k].as_ref()?, cols[k + 1].as_ref()?, cols[k + 2].as_ref()?);
         Some((0..a.len()).map(|i| [a[i], b[i], c[i]]).collect())
     };
-    Ok(ImuLog {
-        gyr: triple(0).expect("required"),
-        acc: triple(3).expect("required"),
-        mag: triple(6),
-    })
+    Ok(ImuLog { gyr: triple(0).expect("required"), acc: triple(3).expect("required"), mag: triple(6) })
 }
 
 fn clean_name(s: &str) -> &str {
     let s = s.trim_start_matches('\u{feff}').trim();
-    let s = s
-        .strip_prefix('"')
-        .and_then(|t| t.strip_suffix('"'))
-        .unwrap_or(s);
+    let s = s.strip_prefix('"').and_then(|t| t.strip_suffix('"')).unwrap_or(s);
     s.trim()
 }
 
-fn read_table<R: BufRead>(
-    mut reader: R,
-    path: &Path,
-    names: &[&str],
-    required: &[bool],
-) -> Result<Vec<Option<Vec<f64>>>, FuseError> {
+fn read_table<R: BufRead>(mut reader: R, path: &Path, names: &[&str], required: &[bool]) -> Result<Vec<Option<Vec<f64>>>, FuseError> {
     let p = || PathBuf::from(path);
     let mut line = String::new();
     let mut lineno = 0usize;
     let read = |reader: &mut R, line: &mut String, lineno: usize| -> Result<usize, FuseError> {
         line.clear();
-        reader.read_line(line).map_err(|e| FuseError::Io {
-            path: p(),
-            line: Some(lineno + 1),
-            source: e,
-        })
+        reader.read_line(line).map_err(|e| FuseError::Io { path: p(), line: Some(lineno + 1), source: e })
     };
     // header
     loop {
@@ -175,20 +127,12 @@ fn read_table<R: BufRead>(
             break;
         }
     }
-    let header: Vec<String> = line
-        .trim_end_matches(['\n', '\r'])
-        .split(',')
-        .map(|s| clean_name(s).to_string())
-        .collect();
+    let header: Vec<String> = line.trim_end_matches(['\n', '\r']).split(',').map(|s| clean_name(s).to_string()).collect();
     let mut index: Vec<Option<usize>> = Vec::with_capacity(names.len());
     for (k, name) in names.iter().enumerate() {
         let pos = header.iter().position(|h| h == name);
         if pos.is_none() && required[k] {
-            return Err(FuseError::MissingColumn {
-                path: p(),
-                column: name.to_string(),
-                header: header.clone(),
-            });
+            return Err(FuseError::MissingColumn { path: p(), column: name.to_string(), header: header.clone() });
         }
         index.push(pos);
     }
@@ -230,12 +174,7 @@ fn read_table<R: BufRead>(
             }
         }
         if found != nfields {
-            return Err(FuseError::FieldCount {
-                path: p(),
-                line: lineno,
-                expected: nfields,
-                found,
-            });
+            return Err(FuseError::FieldCount { path: p(), line: lineno, expected: nfields, found });
         }
     }
     Ok(cols)
@@ -248,10 +187,7 @@ pub fn fuse_file(path: impl AsRef<Path>, opts: &FuseOptions) -> Result<Vec<[f64;
 }
 
 /// [`fuse_file`], also returning the update statistics.
-pub fn fuse_file_with_stats(
-    path: impl AsRef<Path>,
-    opts: &FuseOptions,
-) -> Result<(Vec<[f64; 4]>, FuseStats), FuseError> {
+pub fn fuse_file_with_stats(path: impl AsRef<Path>, opts: &FuseOptions) -> Result<(Vec<[f64; 4]>, FuseStats), FuseError> {
     let log = read_imu_csv(path, !opts.imu_only)?;
     fuse_with_stats(&log.gyr, &log.acc, log.mag.as_deref(), opts)
 }
@@ -269,11 +205,7 @@ pub fn write_quaternions<W: Write>(mut w: W, quats: &[[f64; 4]]) -> io::Result<(
 /// [`write_quaternions`] to a file (created or truncated).
 pub fn write_quaternions_file(path: impl AsRef<Path>, quats: &[[f64; 4]]) -> Result<(), FuseError> {
     let path = path.as_ref();
-    let io_err = |e| FuseError::Io {
-        path: path.to_path_buf(),
-        line: None,
-        source: e,
-    };
+    let io_err = |e| FuseError::Io { path: path.to_path_buf(), line: None, source: e };
     let f = File::create(path).map_err(io_err)?;
     write_quaternions(io::BufWriter::new(f), quats).map_err(io_err)
 }
@@ -281,9 +213,7 @@ pub fn write_quaternions_file(path: impl AsRef<Path>, quats: &[[f64; 4]]) -> Res
 /// Reads a file written by [`write_quaternions`] (or any CSV with `qw,qx,qy,qz` columns).
 pub fn read_quaternions(path: impl AsRef<Path>) -> Result<Vec<[f64; 4]>, FuseError> {
     let c = read_columns(path, &["qw", "qx", "qy", "qz"])?;
-    Ok((0..c[0].len())
-        .map(|i| [c[0][i], c[1][i], c[2][i], c[3][i]])
-        .collect())
+    Ok((0..c[0].len()).map(|i| [c[0][i], c[1][i], c[2][i], c[3][i]]).collect())
 }
 
 /// The BROAD benchmark data (D. Laidig et al., 2021; CC BY 4.0, not part of the repository) that
@@ -330,15 +260,9 @@ mod tests {
         let log = read_imu_from(txt.as_bytes(), "mem.csv", false).unwrap();
         assert!(log.mag.is_none());
         let e = read_imu_from(txt.as_bytes(), "mem.csv", true).unwrap_err();
-        assert!(
-            matches!(&e, FuseError::MissingColumn { column, .. } if column == "mag_x"),
-            "{e}"
-        );
+        assert!(matches!(&e, FuseError::MissingColumn { column, .. } if column == "mag_x"), "{e}");
         let msg = e.to_string();
-        assert!(
-            msg.contains("mem.csv") && msg.contains("mag_x") && msg.contains("line 1"),
-            "{msg}"
-        );
+        assert!(msg.contains("mem.csv") && msg.contains("mag_x") && msg.contains("line 1"), "{msg}");
     }
 
     #[test]
@@ -346,60 +270,19 @@ mod tests {
         let txt = "gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n0,0,0,0,0,1\n0,0,0,0,abc,1\n";
         let e = read_imu_from(txt.as_bytes(), "f.csv", false).unwrap_err();
         let msg = e.to_string();
-        assert!(
-            matches!(&e, FuseError::BadNumber { line: 3, field: 5, column, .. } if column == "acc_y"),
-            "{msg}"
-        );
-        assert!(
-            msg.contains("f.csv")
-                && msg.contains("line 3")
-                && msg.contains("acc_y")
-                && msg.contains("abc"),
-            "{msg}"
-        );
+        assert!(matches!(&e, FuseError::BadNumber { line: 3, field: 5, column, .. } if column == "acc_y"), "{msg}");
+        assert!(msg.contains("f.csv") && msg.contains("line 3") && msg.contains("acc_y") && msg.contains("abc"), "{msg}");
 
         let txt = "gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n0,0,0,0,0,1\n0,0,0,0,0\n";
         let e = read_imu_from(txt.as_bytes(), "f.csv", false).unwrap_err();
-        assert!(
-            matches!(
-                e,
-                FuseError::FieldCount {
-                    line: 3,
-                    expected: 6,
-                    found: 5,
-                    ..
-                }
-            ),
-            "{e}"
-        );
+        assert!(matches!(e, FuseError::FieldCount { line: 3, expected: 6, found: 5, .. }), "{e}");
         let txt = "gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n0,0,0,0,0,1,7\n";
         let e = read_imu_from(txt.as_bytes(), "f.csv", false).unwrap_err();
-        assert!(
-            matches!(
-                e,
-                FuseError::FieldCount {
-                    line: 2,
-                    expected: 6,
-                    found: 7,
-                    ..
-                }
-            ),
-            "{e}"
-        );
+        assert!(matches!(e, FuseError::FieldCount { line: 2, expected: 6, found: 7, .. }), "{e}");
 
         let txt = "gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n0,,0,0,0,1\n";
         let e = read_imu_from(txt.as_bytes(), "f.csv", false).unwrap_err();
-        assert!(
-            matches!(
-                e,
-                FuseError::BadNumber {
-                    line: 2,
-                    field: 2,
-                    ..
-                }
-            ),
-            "{e}"
-        );
+        assert!(matches!(e, FuseError::BadNumber { line: 2, field: 2, .. }), "{e}");
 
         let e = read_imu_from("".as_bytes(), "f.csv", false).unwrap_err();
         assert!(matches!(e, FuseError::Empty { .. }), "{e}");
@@ -416,13 +299,7 @@ mod tests {
                    0,0,0.1,0,0,9.8,nan,0,-40\n";
         let log = read_imu_from(txt.as_bytes(), "f.csv", true).unwrap();
         assert!(log.gyr[1][0].is_nan() && log.acc[1][0].is_nan());
-        let (q, st) = crate::fuse_with_stats(
-            &log.gyr,
-            &log.acc,
-            log.mag.as_deref(),
-            &FuseOptions::new(100.0, 0.1),
-        )
-        .unwrap();
+        let (q, st) = crate::fuse_with_stats(&log.gyr, &log.acc, log.mag.as_deref(), &FuseOptions::new(100.0, 0.1)).unwrap();
         assert!(q.iter().all(|q| q.iter().all(|v| v.is_finite())));
         assert_eq!(st.skipped_bad_gyro, 1);
         assert_eq!(st.imu, 1);
@@ -449,10 +326,7 @@ mod tests {
         let plain = d.join("a.csv");
         std::fs::write(&plain, GOOD).unwrap();
         let gz = d.join("a.csv.gz");
-        let mut enc = flate2::write::GzEncoder::new(
-            File::create(&gz).unwrap(),
-            flate2::Compression::default(),
-        );
+        let mut enc = flate2::write::GzEncoder::new(File::create(&gz).unwrap(), flate2::Compression::default());
         enc.write_all(GOOD.as_bytes()).unwrap();
         enc.finish().unwrap();
         for mode in [Mode::Paper, Mode::Xio] {

@@ -84,12 +84,7 @@ pub struct Madgwick<T> {
 impl<T: Real> Madgwick<T> {
     /// Identity orientation.
     pub fn new(beta: T, mode: Mode) -> Self {
-        Madgwick {
-            q: Quat::identity(),
-            beta,
-            mode,
-            max_dt: T::from_f64(DEFAULT_MAX_DT),
-        }
+        Madgwick { q: Quat::identity(), beta, mode, max_dt: T::from_f64(DEFAULT_MAX_DT) }
     }
 
     /// Starts from `q` (normalised; identity if `q` is not a usable quaternion).
@@ -212,13 +207,7 @@ impl<T: Real> Madgwick<T> {
     }
 
     /// [`update_marg`](Self::update_marg) if `mag` is `Some`, else [`update_imu`](Self::update_imu).
-    pub fn update(
-        &mut self,
-        gyr: Vec3<T>,
-        acc: Vec3<T>,
-        mag: Option<Vec3<T>>,
-        dt: T,
-    ) -> UpdateKind {
+    pub fn update(&mut self, gyr: Vec3<T>, acc: Vec3<T>, mag: Option<Vec3<T>>, dt: T) -> UpdateKind {
         match mag {
             Some(m) => self.update_marg(gyr, acc, m, dt),
             None => self.update_imu(gyr, acc, dt),
@@ -294,11 +283,7 @@ fn paper_imu<T: Real>(q: Quat<T>, g: Vec3<T>, acc: Vec3<T>, beta: T, dt: T) -> Q
     let a = unit(acc);
     let (q1, q2, q3, q4) = (q.w, q.x, q.y, q.z);
     let two = T::TWO;
-    let f = [
-        two * (q2 * q4 - q1 * q3) - a[0],
-        two * (q1 * q2 + q3 * q4) - a[1],
-        two * (T::HALF - q2 * q2 - q3 * q3) - a[2],
-    ];
+    let f = [two * (q2 * q4 - q1 * q3) - a[0], two * (q1 * q2 + q3 * q4) - a[1], two * (T::HALF - q2 * q2 - q3 * q3) - a[2]];
     // J_g rows: [-2q3, 2q4, -2q1, 2q2], [2q2, 2q1, 2q4, 2q3], [0, -4q2, -4q3, 0]
     let s = [
         -two * q3 * f[0] + two * q2 * f[1],
@@ -312,29 +297,14 @@ fn paper_imu<T: Real>(q: Quat<T>, g: Vec3<T>, acc: Vec3<T>, beta: T, dt: T) -> Q
 
 /// Objective `[f_g; f_b]` (eqs. 25, 29) with `b = [0, bx, 0, bz]` from eqs. 45–46, and
 /// `[J_g; J_b]ᵀ f` (eqs. 26, 30).
-fn paper_marg<T: Real>(
-    q: Quat<T>,
-    g: Vec3<T>,
-    acc: Vec3<T>,
-    mag: Vec3<T>,
-    beta: T,
-    dt: T,
-) -> Quat<T> {
+fn paper_marg<T: Real>(q: Quat<T>, g: Vec3<T>, acc: Vec3<T>, mag: Vec3<T>, beta: T, dt: T) -> Quat<T> {
     paper_marg_scaled(q, g, acc, mag, beta, dt, T::ONE)
 }
 
 /// [`paper_marg`] with the reference field scaled by `field_scale` (1 for the report; ½ gives
 /// the x-io quirk, which tests use to check [`xio_marg`] independently).
 #[allow(clippy::too_many_arguments)]
-fn paper_marg_scaled<T: Real>(
-    q: Quat<T>,
-    g: Vec3<T>,
-    acc: Vec3<T>,
-    mag: Vec3<T>,
-    beta: T,
-    dt: T,
-    field_scale: T,
-) -> Quat<T> {
+fn paper_marg_scaled<T: Real>(q: Quat<T>, g: Vec3<T>, acc: Vec3<T>, mag: Vec3<T>, beta: T, dt: T, field_scale: T) -> Quat<T> {
     let mut qd = q_dot(q, g);
     let a = unit(acc);
     let m = unit(mag);
@@ -359,24 +329,9 @@ fn paper_marg_scaled<T: Real>(
         [-two * q3, two * q4, -two * q1, two * q2],
         [two * q2, two * q1, two * q4, two * q3],
         [T::ZERO, -four * q2, -four * q3, T::ZERO],
-        [
-            -two * bz * q3,
-            two * bz * q4,
-            -four * bx * q3 - two * bz * q1,
-            -four * bx * q4 + two * bz * q2,
-        ],
-        [
-            -two * bx * q4 + two * bz * q2,
-            two * bx * q3 + two * bz * q1,
-            two * bx * q2 + two * bz * q4,
-            -two * bx * q1 + two * bz * q3,
-        ],
-        [
-            two * bx * q3,
-            two * bx * q4 - four * bz * q2,
-            two * bx * q1 - four * bz * q3,
-            two * bx * q2,
-        ],
+        [-two * bz * q3, two * bz * q4, -four * bx * q3 - two * bz * q1, -four * bx * q4 + two * bz * q2],
+        [-two * bx * q4 + two * bz * q2, two * bx * q3 + two * bz * q1, two * bx * q2 + two * bz * q4, -two * bx * q1 + two * bz * q3],
+        [two * bx * q3, two * bx * q4 - four * bz * q2, two * bx * q1 - four * bz * q3, two * bx * q2],
     ];
     let mut s = [T::ZERO; 4];
     for (c, sc) in s.iter_mut().enumerate() {
@@ -419,14 +374,8 @@ fn xio_imu<T: Real>(q: Quat<T>, g: Vec3<T>, acc: Vec3<T>, beta: T, dt: T) -> Qua
     let q3q3 = q3 * q3;
 
     let s0 = _4q0 * q2q2 + _2q2 * ax + _4q0 * q1q1 - _2q1 * ay;
-    let s1 = _4q1 * q3q3 - _2q3 * ax + T::FOUR * q0q0 * q1 - _2q0 * ay - _4q1
-        + _8q1 * q1q1
-        + _8q1 * q2q2
-        + _4q1 * az;
-    let s2 = T::FOUR * q0q0 * q2 + _2q0 * ax + _4q2 * q3q3 - _2q3 * ay - _4q2
-        + _8q2 * q1q1
-        + _8q2 * q2q2
-        + _4q2 * az;
+    let s1 = _4q1 * q3q3 - _2q3 * ax + T::FOUR * q0q0 * q1 - _2q0 * ay - _4q1 + _8q1 * q1q1 + _8q1 * q2q2 + _4q1 * az;
+    let s2 = T::FOUR * q0q0 * q2 + _2q0 * ax + _4q2 * q3q3 - _2q3 * ay - _4q2 + _8q2 * q1q1 + _8q2 * q2q2 + _4q2 * az;
     let s3 = T::FOUR * q1q1 * q3 - _2q1 * ax + T::FOUR * q2q2 * q3 - _2q2 * ay;
     apply_step(&mut qd, [s0, s1, s2, s3], beta);
     integrate(q, qd, dt)
@@ -434,14 +383,7 @@ fn xio_imu<T: Real>(q: Quat<T>, g: Vec3<T>, acc: Vec3<T>, beta: T, dt: T) -> Qua
 
 /// `MadgwickAHRSupdate` with valid (non-zero) accelerometer and magnetometer vectors.
 #[allow(clippy::too_many_arguments)]
-fn xio_marg<T: Real>(
-    q: Quat<T>,
-    g: Vec3<T>,
-    acc: Vec3<T>,
-    mag: Vec3<T>,
-    beta: T,
-    dt: T,
-) -> Quat<T> {
+fn xio_marg<T: Real>(q: Quat<T>, g: Vec3<T>, acc: Vec3<T>, mag: Vec3<T>, beta: T, dt: T) -> Quat<T> {
     let (q0, q1, q2, q3) = (q.w, q.x, q.y, q.z);
     let mut qd = q_dot(q, g);
     let two = T::TWO;
@@ -476,18 +418,11 @@ fn xio_marg<T: Real>(
     let q2q3 = q2 * q3;
     let q3q3 = q3 * q3;
 
-    let hx = mx * q0q0 - _2q0my * q3 + _2q0mz * q2 + mx * q1q1 + _2q1 * my * q2 + _2q1 * mz * q3
-        - mx * q2q2
-        - mx * q3q3;
-    let hy = _2q0mx * q3 + my * q0q0 - _2q0mz * q1 + _2q1mx * q2 - my * q1q1
-        + my * q2q2
-        + _2q2 * mz * q3
-        - my * q3q3;
+    let hx = mx * q0q0 - _2q0my * q3 + _2q0mz * q2 + mx * q1q1 + _2q1 * my * q2 + _2q1 * mz * q3 - mx * q2q2 - mx * q3q3;
+    let hy = _2q0mx * q3 + my * q0q0 - _2q0mz * q1 + _2q1mx * q2 - my * q1q1 + my * q2q2 + _2q2 * mz * q3 - my * q3q3;
     // The x-io quirk: these hold bx and bz, not 2bx and 2bz.
     let _2bx = (hx * hx + hy * hy).sqrt();
-    let _2bz = -_2q0mx * q2 + _2q0my * q1 + mz * q0q0 + _2q1mx * q3 - mz * q1q1 + _2q2 * my * q3
-        - mz * q2q2
-        + mz * q3q3;
+    let _2bz = -_2q0mx * q2 + _2q0my * q1 + mz * q0q0 + _2q1mx * q3 - mz * q1q1 + _2q2 * my * q3 - mz * q2q2 + mz * q3q3;
     let _4bx = two * _2bx;
     let _4bz = two * _2bz;
 
@@ -499,22 +434,13 @@ fn xio_marg<T: Real>(
     let fmy = _2bx * (q1q2 - q0q3) + _2bz * (q0q1 + q2q3) - my;
     let fmz = _2bx * (q0q2 + q1q3) + _2bz * (T::HALF - q1q1 - q2q2) - mz;
 
-    let s0 = -_2q2 * fax + _2q1 * fay - _2bz * q2 * fmx
-        + (-_2bx * q3 + _2bz * q1) * fmy
-        + _2bx * q2 * fmz;
-    let s1 = _2q3 * fax + _2q0 * fay - T::FOUR * q1 * faz
-        + _2bz * q3 * fmx
-        + (_2bx * q2 + _2bz * q0) * fmy
-        + (_2bx * q3 - _4bz * q1) * fmz;
+    let s0 = -_2q2 * fax + _2q1 * fay - _2bz * q2 * fmx + (-_2bx * q3 + _2bz * q1) * fmy + _2bx * q2 * fmz;
+    let s1 = _2q3 * fax + _2q0 * fay - T::FOUR * q1 * faz + _2bz * q3 * fmx + (_2bx * q2 + _2bz * q0) * fmy + (_2bx * q3 - _4bz * q1) * fmz;
     let s2 = -_2q0 * fax + _2q3 * fay - T::FOUR * q2 * faz
         + (-_4bx * q2 - _2bz * q0) * fmx
         + (_2bx * q1 + _2bz * q3) * fmy
         + (_2bx * q0 - _4bz * q2) * fmz;
-    let s3 = _2q1 * fax
-        + _2q2 * fay
-        + (-_4bx * q3 + _2bz * q1) * fmx
-        + (-_2bx * q0 + _2bz * q2) * fmy
-        + _2bx * q1 * fmz;
+    let s3 = _2q1 * fax + _2q2 * fay + (-_4bx * q3 + _2bz * q1) * fmx + (-_2bx * q0 + _2bz * q2) * fmy + _2bx * q1 * fmz;
     apply_step(&mut qd, [s0, s1, s2, s3], beta);
     integrate(q, qd, dt)
 }
@@ -537,17 +463,12 @@ mod tests {
             [self.f() * s, self.f() * s, self.f() * s]
         }
         fn q(&mut self) -> Quat<f64> {
-            Quat::new(self.f(), self.f(), self.f(), self.f())
-                .normalized()
-                .unwrap()
+            Quat::new(self.f(), self.f(), self.f(), self.f()).normalized().unwrap()
         }
     }
 
     fn close(a: Quat<f64>, b: Quat<f64>, tol: f64) -> bool {
-        (a.w - b.w).abs() <= tol
-            && (a.x - b.x).abs() <= tol
-            && (a.y - b.y).abs() <= tol
-            && (a.z - b.z).abs() <= tol
+        (a.w - b.w).abs() <= tol && (a.x - b.x).abs() <= tol && (a.y - b.y).abs() <= tol && (a.z - b.z).abs() <= tol
     }
 
     #[test]
@@ -608,19 +529,10 @@ mod tests {
             let mut reference = start(mode);
             reference.set_beta(0.0);
             reference.update_imu(G, A, 0.01); // β = 0: pure gyro integration
-            for bad in [
-                [0.0, 0.0, 0.0],
-                [f64::NAN, 0.0, 9.8],
-                [f64::INFINITY, 0.0, 0.0],
-                [1e200, 1e200, 0.0],
-            ] {
+            for bad in [[0.0, 0.0, 0.0], [f64::NAN, 0.0, 9.8], [f64::INFINITY, 0.0, 0.0], [1e200, 1e200, 0.0]] {
                 for with_mag in [false, true] {
                     let mut f = start(mode);
-                    let k = if with_mag {
-                        f.update_marg(G, bad, M, 0.01)
-                    } else {
-                        f.update_imu(G, bad, 0.01)
-                    };
+                    let k = if with_mag { f.update_marg(G, bad, M, 0.01) } else { f.update_imu(G, bad, 0.01) };
                     assert_eq!(k, UpdateKind::GyroOnly, "{mode:?} {bad:?}");
                     assert!(close(f.quaternion(), reference.quaternion(), 1e-15));
                 }
@@ -633,12 +545,7 @@ mod tests {
         for mode in [Mode::Paper, Mode::Xio] {
             let mut reference = start(mode);
             assert_eq!(reference.update_imu(G, A, 0.01), UpdateKind::Imu);
-            for bad in [
-                [0.0, 0.0, 0.0],
-                [0.0, f64::NAN, 0.0],
-                [0.0, 0.0, f64::NEG_INFINITY],
-                [1e300, 0.0, 0.0],
-            ] {
+            for bad in [[0.0, 0.0, 0.0], [0.0, f64::NAN, 0.0], [0.0, 0.0, f64::NEG_INFINITY], [1e300, 0.0, 0.0]] {
                 let mut f = start(mode);
                 assert_eq!(f.update_marg(G, A, bad, 0.01), UpdateKind::Imu);
                 assert_eq!(f.quaternion(), reference.quaternion());
@@ -694,17 +601,11 @@ mod tests {
         // Perfectly aligned: f = 0, ∇f = 0. The C code computes 0 · (1/sqrt(0)) = NaN here.
         for mode in [Mode::Paper, Mode::Xio] {
             let mut f = Madgwick::<f32>::new(0.1, mode);
-            assert_eq!(
-                f.update_imu([0.0; 3], [0.0, 0.0, 1.0], 0.01),
-                UpdateKind::Imu
-            );
+            assert_eq!(f.update_imu([0.0; 3], [0.0, 0.0, 1.0], 0.01), UpdateKind::Imu);
             assert_eq!(f.quaternion(), Quat::identity());
         }
         let mut f = Madgwick::<f32>::new(0.1, Mode::Paper);
-        assert_eq!(
-            f.update_marg([0.0; 3], [0.0, 0.0, 9.8], [20.0, 0.0, -40.0], 0.01),
-            UpdateKind::Marg
-        );
+        assert_eq!(f.update_marg([0.0; 3], [0.0, 0.0, 9.8], [20.0, 0.0, -40.0], 0.01), UpdateKind::Marg);
         assert_eq!(f.quaternion(), Quat::identity());
     }
 
@@ -714,49 +615,21 @@ mod tests {
             let mut f = Madgwick::<f32>::new(0.5, mode);
             type Row = (Vec3<f32>, Vec3<f32>, Vec3<f32>, f32);
             let garbage: [Row; 10] = [
-                (
-                    [1e30, -1e30, 1e30],
-                    [0.0, 0.0, 9.8],
-                    [20.0, 0.0, -40.0],
-                    0.01,
-                ),
-                (
-                    [f32::MAX, f32::MAX, f32::MAX],
-                    [f32::MAX, 0.0, 0.0],
-                    [f32::MIN, 0.0, 0.0],
-                    0.01,
-                ),
-                (
-                    [34.9, -34.9, 34.9],
-                    [156.9, 156.9, -156.9],
-                    [4912.0, 4912.0, -4912.0],
-                    0.01,
-                ), // saturated
-                ([0.0; 3], [1e-30, 1e-30, 1e-30], [1e-30, 0.0, 0.0], 0.01), // squared norms underflow
+                ([1e30, -1e30, 1e30], [0.0, 0.0, 9.8], [20.0, 0.0, -40.0], 0.01),
+                ([f32::MAX, f32::MAX, f32::MAX], [f32::MAX, 0.0, 0.0], [f32::MIN, 0.0, 0.0], 0.01),
+                ([34.9, -34.9, 34.9], [156.9, 156.9, -156.9], [4912.0, 4912.0, -4912.0], 0.01), // saturated
+                ([0.0; 3], [1e-30, 1e-30, 1e-30], [1e-30, 0.0, 0.0], 0.01),                     // squared norms underflow
                 ([f32::NAN; 3], [f32::NAN; 3], [f32::NAN; 3], f32::NAN),
                 ([1.0; 3], [1.0; 3], [1.0; 3], f32::INFINITY),
                 ([1.0; 3], [f32::INFINITY; 3], [1.0; 3], 0.01),
-                (
-                    [f32::MIN_POSITIVE; 3],
-                    [f32::MIN_POSITIVE, 0.0, 0.0],
-                    [0.0, f32::MIN_POSITIVE, 0.0],
-                    1e-30,
-                ),
+                ([f32::MIN_POSITIVE; 3], [f32::MIN_POSITIVE, 0.0, 0.0], [0.0, f32::MIN_POSITIVE, 0.0], 1e-30),
                 ([3.0e19, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], 1.0),
-                (
-                    [-1e38, 1e38, 0.0],
-                    [1e19, 1e19, 1e19],
-                    [1e19, -1e19, 1e19],
-                    0.5,
-                ),
+                ([-1e38, 1e38, 0.0], [1e19, 1e19, 1e19], [1e19, -1e19, 1e19], 0.5),
             ];
             for _ in 0..50 {
                 for (g, a, m, dt) in garbage {
                     f.update_marg(g, a, m, dt);
-                    assert!(
-                        f.quaternion().is_finite(),
-                        "{mode:?} {g:?} {a:?} {m:?} {dt}"
-                    );
+                    assert!(f.quaternion().is_finite(), "{mode:?} {g:?} {a:?} {m:?} {dt}");
                     let n = f.quaternion().norm();
                     assert!((n - 1.0).abs() < 1e-3, "{mode:?} norm {n}");
                     f.update_imu(g, a, dt);
@@ -777,15 +650,9 @@ mod tests {
         for mode in [Mode::Paper, Mode::Xio] {
             let mut f = Madgwick::<f32>::new(0.1, mode);
             let q0 = f.quaternion();
-            assert_eq!(
-                f.update_imu([3e38, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0),
-                UpdateKind::Skipped(Skip::NonFinite)
-            );
+            assert_eq!(f.update_imu([3e38, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0), UpdateKind::Skipped(Skip::NonFinite));
             assert_eq!(f.quaternion(), q0);
-            assert_eq!(
-                f.update_marg([0.0, -3e38, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, -1.0], 1.0),
-                UpdateKind::Skipped(Skip::NonFinite)
-            );
+            assert_eq!(f.update_marg([0.0, -3e38, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, -1.0], 1.0), UpdateKind::Skipped(Skip::NonFinite));
             assert_eq!(f.quaternion(), q0);
         }
     }

@@ -65,11 +65,7 @@ pub fn from_acc<T: Real>(acc: Vec3<T>) -> Option<Quat<T>> {
     from_acc_mag(acc, [T::ONE, T::ZERO, T::ZERO]).or_else(|| {
         // x axis vertical: let the sensor's y axis point west (yaw undefined at ±90° pitch).
         let z = normalize3(acc)?;
-        let y = normalize3([
-            T::ZERO - z[1] * z[0],
-            T::ONE - z[1] * z[1],
-            T::ZERO - z[1] * z[2],
-        ])?;
+        let y = normalize3([T::ZERO - z[1] * z[0], T::ONE - z[1] * z[1], T::ZERO - z[1] * z[2]])?;
         let x = cross(y, z);
         Some(Quat::from_rotation_matrix([x, y, z]))
     })
@@ -85,9 +81,7 @@ mod tests {
         (0..n).map(move |_| {
             let mut c = [0.0; 4];
             for v in c.iter_mut() {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
                 *v = ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0;
             }
             Quat::from(c).normalized().unwrap()

@@ -84,18 +84,18 @@ pub use real::Real;
 pub use batch::{fuse, fuse_with_stats, FuseError, FuseOptions, FuseStats, InitOrientation};
 #[cfg(feature = "std")]
 pub use csv::{
-    broad_dir, fuse_file, fuse_file_with_stats, read_columns, read_imu_csv, read_quaternions,
-    write_quaternions, write_quaternions_file, ImuLog,
+    broad_dir, fuse_file, fuse_file_with_stats, read_columns, read_imu_csv, read_quaternions, write_quaternions, write_quaternions_file,
+    ImuLog,
 };
 #[cfg(feature = "std")]
 pub use synth::{ImuSynth, RawImu, SynthConfig};
 #[cfg(feature = "std")]
 pub use vqf::{
-    fuse_vqf, GyroBias, MagInput, MagUse, PeriodTracking, SamplePeriods, Vqf, VqfError, VqfOptions,
-    VqfOutcome, VqfParams, VqfRun, VqfSkip, VqfSnapshot, VqfStats,
+    fuse_vqf, GyroBias, MagInput, MagUse, PeriodTracking, SamplePeriods, Vqf, VqfError, VqfOptions, VqfOutcome, VqfParams, VqfRun, VqfSkip,
+    VqfSnapshot, VqfStats,
 };
 #[cfg(feature = "std")]
 pub use vqf_offline::{
-    measure_periods, offline_vqf, offline_vqf_fixed, offline_vqf_rows, OfflineInput, OfflineOut,
-    OfflineRow, OfflineRows, OfflineRun, OfflineSink, OFFLINE_BYTES_PER_ROW,
+    measure_periods, offline_vqf, offline_vqf_fixed, offline_vqf_rows, OfflineInput, OfflineOut, OfflineRow, OfflineRows, OfflineRun,
+    OfflineSink, OFFLINE_BYTES_PER_ROW,
 };

@@ -37,16 +37,8 @@ pub fn errors(est: [f64; 4], reference: [f64; 4]) -> (f64, f64, f64) {
 
 /// RMS of [`errors`] over the samples with `mask[i]` (all samples if `mask` is `None`).
 /// Panics if the slices differ in length.
-pub fn rmse_deg(
-    est: &[[f64; 4]],
-    reference: &[[f64; 4]],
-    mask: Option<&[bool]>,
-) -> OrientationRmse {
-    assert_eq!(
-        est.len(),
-        reference.len(),
-        "estimate and reference lengths differ"
-    );
+pub fn rmse_deg(est: &[[f64; 4]], reference: &[[f64; 4]], mask: Option<&[bool]>) -> OrientationRmse {
+    assert_eq!(est.len(), reference.len(), "estimate and reference lengths differ");
     if let Some(m) = mask {
         assert_eq!(m.len(), est.len(), "mask length differs");
     }
@@ -73,12 +65,7 @@ pub fn rmse_deg(
             (s / n as f64).sqrt().to_degrees()
         }
     };
-    OrientationRmse {
-        total_deg: f(st),
-        heading_deg: f(sh),
-        inclination_deg: f(si),
-        samples: n,
-    }
+    OrientationRmse { total_deg: f(st), heading_deg: f(sh), inclination_deg: f(si), samples: n }
 }
 
 #[cfg(test)]
@@ -91,19 +78,11 @@ mod tests {
         // pure heading error of 5°
         let e = Quat::from_axis_angle([0.0, 0.0, 1.0], 5f64.to_radians());
         let (t, h, i) = errors((e * r).to_array(), r.to_array());
-        assert!(
-            (t.to_degrees() - 5.0).abs() < 1e-9
-                && (h.to_degrees() - 5.0).abs() < 1e-9
-                && i.abs() < 1e-7
-        );
+        assert!((t.to_degrees() - 5.0).abs() < 1e-9 && (h.to_degrees() - 5.0).abs() < 1e-9 && i.abs() < 1e-7);
         // pure inclination error of 3° about an earth-horizontal axis
         let e = Quat::from_axis_angle([1.0, 1.0, 0.0], 3f64.to_radians());
         let (t, h, i) = errors((e * r).to_array(), (-r).to_array());
-        assert!(
-            (t.to_degrees() - 3.0).abs() < 1e-9
-                && h.abs() < 1e-9
-                && (i.to_degrees() - 3.0).abs() < 1e-9
-        );
+        assert!((t.to_degrees() - 3.0).abs() < 1e-9 && h.abs() < 1e-9 && (i.to_degrees() - 3.0).abs() < 1e-9);
         // RMSE, mask and NaN handling
         let est = [(e * r).to_array(), r.to_array(), r.to_array()];
         let refq = [r.to_array(), [f64::NAN; 4], r.to_array()];

@@ -67,12 +67,7 @@ impl<T: Real> Quat<T> {
 
     /// Converts the scalar type (e.g. `Quat<f32>` → `Quat<f64>`).
     pub fn cast<U: Real>(self) -> Quat<U> {
-        Quat::new(
-            U::from_f64(self.w.to_f64()),
-            U::from_f64(self.x.to_f64()),
-            U::from_f64(self.y.to_f64()),
-            U::from_f64(self.z.to_f64()),
-        )
+        Quat::new(U::from_f64(self.w.to_f64()), U::from_f64(self.x.to_f64()), U::from_f64(self.y.to_f64()), U::from_f64(self.z.to_f64()))
     }
 
     /// Rotation by `angle` radians about `axis` (need not be unit length; a zero axis gives identity).
@@ -92,12 +87,7 @@ impl<T: Real> Quat<T> {
         let (sr, cr) = ((roll * T::HALF).sin(), (roll * T::HALF).cos());
         let (sp, cp) = ((pitch * T::HALF).sin(), (pitch * T::HALF).cos());
         let (sy, cy) = ((yaw * T::HALF).sin(), (yaw * T::HALF).cos());
-        Quat::new(
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        )
+        Quat::new(cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
     }
 
     pub fn conj(self) -> Self {
@@ -182,36 +172,16 @@ impl<T: Real> Quat<T> {
         let tr = m[0][0] + m[1][1] + m[2][2];
         let q = if tr > T::ZERO {
             let s = (tr + T::ONE).sqrt() * T::TWO; // 4w
-            Quat::new(
-                s / T::FOUR,
-                (m[2][1] - m[1][2]) / s,
-                (m[0][2] - m[2][0]) / s,
-                (m[1][0] - m[0][1]) / s,
-            )
+            Quat::new(s / T::FOUR, (m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s)
         } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
             let s = (T::ONE + m[0][0] - m[1][1] - m[2][2]).sqrt() * T::TWO; // 4x
-            Quat::new(
-                (m[2][1] - m[1][2]) / s,
-                s / T::FOUR,
-                (m[0][1] + m[1][0]) / s,
-                (m[0][2] + m[2][0]) / s,
-            )
+            Quat::new((m[2][1] - m[1][2]) / s, s / T::FOUR, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s)
         } else if m[1][1] > m[2][2] {
             let s = (T::ONE + m[1][1] - m[0][0] - m[2][2]).sqrt() * T::TWO; // 4y
-            Quat::new(
-                (m[0][2] - m[2][0]) / s,
-                (m[0][1] + m[1][0]) / s,
-                s / T::FOUR,
-                (m[1][2] + m[2][1]) / s,
-            )
+            Quat::new((m[0][2] - m[2][0]) / s, (m[0][1] + m[1][0]) / s, s / T::FOUR, (m[1][2] + m[2][1]) / s)
         } else {
             let s = (T::ONE + m[2][2] - m[0][0] - m[1][1]).sqrt() * T::TWO; // 4z
-            Quat::new(
-                (m[1][0] - m[0][1]) / s,
-                (m[0][2] + m[2][0]) / s,
-                (m[1][2] + m[2][1]) / s,
-                s / T::FOUR,
-            )
+            Quat::new((m[1][0] - m[0][1]) / s, (m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, s / T::FOUR)
         };
         q.normalized().unwrap_or_else(Self::identity).canonical()
     }
@@ -221,21 +191,9 @@ impl<T: Real> Quat<T> {
         let Quat { w, x, y, z } = self;
         let (one, two) = (T::ONE, T::TWO);
         [
-            [
-                one - two * (y * y + z * z),
-                two * (x * y - w * z),
-                two * (x * z + w * y),
-            ],
-            [
-                two * (x * y + w * z),
-                one - two * (x * x + z * z),
-                two * (y * z - w * x),
-            ],
-            [
-                two * (x * z - w * y),
-                two * (y * z + w * x),
-                one - two * (x * x + y * y),
-            ],
+            [one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y)],
+            [two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x)],
+            [two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y)],
         ]
     }
 }
@@ -249,11 +207,7 @@ pub(crate) fn norm3<T: Real>(a: Vec3<T>) -> T {
 }
 
 pub(crate) fn cross<T: Real>(a: Vec3<T>, b: Vec3<T>) -> Vec3<T> {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 /// `a / |a|`, or `None` for a zero, overflowing or non-finite vector.
@@ -339,9 +293,7 @@ mod tests {
     fn normalized_rejects_bad() {
         assert!(Quat::new(0.0f32, 0.0, 0.0, 0.0).normalized().is_none());
         assert!(Quat::new(f32::NAN, 0.0, 0.0, 1.0).normalized().is_none());
-        assert!(Quat::new(f32::MAX, f32::MAX, 0.0, 0.0)
-            .normalized()
-            .is_none());
+        assert!(Quat::new(f32::MAX, f32::MAX, 0.0, 0.0).normalized().is_none());
         assert!(!usable3([0.0f32, 0.0, 0.0]));
         assert!(!usable3([1e30f32, 0.0, 0.0]));
         assert!(usable3([1e-3f32, 0.0, 0.0]));

@@ -77,11 +77,7 @@ impl SynthConfig {
             gyr_noise: 0.1_f64.to_radians(),
             acc_noise: 0.02,
             mag_noise: 0.3,
-            gyr_bias: [
-                0.3_f64.to_radians(),
-                -0.2_f64.to_radians(),
-                0.1_f64.to_radians(),
-            ],
+            gyr_bias: [0.3_f64.to_radians(), -0.2_f64.to_radians(), 0.1_f64.to_radians()],
             acc_bias: [0.05, -0.03, 0.04],
             mag_bias: [1.0, -0.5, 0.7],
             gyr_bias_drift: 0.005_f64.to_radians(),
@@ -119,10 +115,7 @@ pub struct SplitMix64 {
 
 impl SplitMix64 {
     pub fn new(seed: u64) -> Self {
-        SplitMix64 {
-            state: seed,
-            spare: None,
-        }
+        SplitMix64 { state: seed, spare: None }
     }
 
     pub fn next_u64(&mut self) -> u64 {
@@ -169,13 +162,7 @@ pub struct ImuSynth {
 
 impl ImuSynth {
     pub fn new(config: SynthConfig, seed: u64) -> Self {
-        ImuSynth {
-            gyr_bias: config.gyr_bias,
-            acc_bias: config.acc_bias,
-            mag_bias: config.mag_bias,
-            rng: SplitMix64::new(seed),
-            config,
-        }
+        ImuSynth { gyr_bias: config.gyr_bias, acc_bias: config.acc_bias, mag_bias: config.mag_bias, rng: SplitMix64::new(seed), config }
     }
 
     pub fn config(&self) -> &SynthConfig {
@@ -196,22 +183,14 @@ impl ImuSynth {
         let ok_dt = dt > 0.0 && dt.is_finite();
         if ok_dt {
             let s = dt.sqrt();
-            let (gd, ad, md) = (
-                c.gyr_bias_drift * s,
-                c.acc_bias_drift * s,
-                c.mag_bias_drift * s,
-            );
+            let (gd, ad, md) = (c.gyr_bias_drift * s, c.acc_bias_drift * s, c.mag_bias_drift * s);
             for i in 0..3 {
                 self.gyr_bias[i] += gd * self.rng.normal();
                 self.acc_bias[i] += ad * self.rng.normal();
                 self.mag_bias[i] += md * self.rng.normal();
             }
         }
-        let rate = if ok_dt {
-            body_rate(q_prev, q_now, dt)
-        } else {
-            [0.0; 3]
-        };
+        let rate = if ok_dt { body_rate(q_prev, q_now, dt) } else { [0.0; 3] };
         let acc_true = q_now.rotate_inverse([0.0, 0.0, c.gravity]);
         let mag_true = q_now.rotate_inverse(c.field_nwu);
         let mut out = RawImu::default();
@@ -288,12 +267,7 @@ mod tests {
 
     #[test]
     fn noise_bias_and_drift_statistics() {
-        let cfg = SynthConfig {
-            gyr_noise: 0.01,
-            gyr_bias: [0.1, 0.0, 0.0],
-            gyr_bias_drift: 0.0,
-            ..SynthConfig::ideal()
-        };
+        let cfg = SynthConfig { gyr_noise: 0.01, gyr_bias: [0.1, 0.0, 0.0], gyr_bias_drift: 0.0, ..SynthConfig::ideal() };
         let mut syn = ImuSynth::new(cfg, 3);
         let q = Quat::identity();
         let n = 20_000;
@@ -309,10 +283,7 @@ mod tests {
         assert!((sd - 0.01).abs() < 5e-4, "{sd}");
 
         // random walk: after T seconds the bias spread is drift·√T
-        let cfg = SynthConfig {
-            gyr_bias_drift: 0.02,
-            ..SynthConfig::ideal()
-        };
+        let cfg = SynthConfig { gyr_bias_drift: 0.02, ..SynthConfig::ideal() };
         let mut finals = Vec::new();
         for seed in 0..300 {
             let mut syn = ImuSynth::new(cfg.clone(), seed);
@@ -322,8 +293,7 @@ mod tests {
             finals.push(syn.biases().0[2]);
         }
         let m = finals.iter().sum::<f64>() / finals.len() as f64;
-        let sd =
-            (finals.iter().map(|b| (b - m) * (b - m)).sum::<f64>() / finals.len() as f64).sqrt();
+        let sd = (finals.iter().map(|b| (b - m) * (b - m)).sum::<f64>() / finals.len() as f64).sqrt();
         assert!((sd - 0.04).abs() < 0.006, "drift sd {sd}");
 
         // deterministic from the seed, different across seeds

@@ -41,11 +41,7 @@ pub enum VqfError {
     BadPeriod { which: &'static str, value: f64 },
     /// A VQF parameter would make the filter panic or divide by zero.
     #[error("VQF parameter {name} = {value} is invalid: {why}")]
-    BadParam {
-        name: &'static str,
-        value: f64,
-        why: &'static str,
-    },
+    BadParam { name: &'static str, value: f64, why: &'static str },
     /// Input arrays of different lengths.
     #[error("invalid input: {0}")]
     Input(String),
@@ -62,19 +58,11 @@ pub struct SamplePeriods {
 impl SamplePeriods {
     /// The same period for all three sensors.
     pub fn uniform(ts: f64) -> Self {
-        SamplePeriods {
-            gyr_s: ts,
-            acc_s: ts,
-            mag_s: ts,
-        }
+        SamplePeriods { gyr_s: ts, acc_s: ts, mag_s: ts }
     }
 
     pub fn validate(&self) -> Result<(), VqfError> {
-        for (which, value) in [
-            ("gyro", self.gyr_s),
-            ("accelerometer", self.acc_s),
-            ("magnetometer", self.mag_s),
-        ] {
+        for (which, value) in [("gyro", self.gyr_s), ("accelerometer", self.acc_s), ("magnetometer", self.mag_s)] {
             if !(value > 0.0 && value.is_finite()) {
                 return Err(VqfError::BadPeriod { which, value });
             }
@@ -87,21 +75,9 @@ impl SamplePeriods {
 /// or that would make a coefficient non-finite.
 pub fn validate_params(p: &VqfParams) -> Result<(), VqfError> {
     let positive = [
-        (
-            "tau_acc",
-            p.tau_acc,
-            "the accelerometer low-pass needs τ > 0",
-        ),
-        (
-            "rest_filter_tau",
-            p.rest_filter_tau,
-            "the rest-detection low-pass needs τ > 0",
-        ),
-        (
-            "bias_forgetting_time",
-            p.bias_forgetting_time,
-            "it divides the bias process noise",
-        ),
+        ("tau_acc", p.tau_acc, "the accelerometer low-pass needs τ > 0"),
+        ("rest_filter_tau", p.rest_filter_tau, "the rest-detection low-pass needs τ > 0"),
+        ("bias_forgetting_time", p.bias_forgetting_time, "it divides the bias process noise"),
     ];
     for (name, value, why) in positive {
         if !(value > 0.0 && value.is_finite()) {
@@ -113,10 +89,7 @@ pub fn validate_params(p: &VqfParams) -> Result<(), VqfError> {
         ("bias_sigma_init", p.bias_sigma_init),
         ("bias_clip", p.bias_clip),
         ("bias_sigma_motion", p.bias_sigma_motion),
-        (
-            "bias_vertical_forgetting_factor",
-            p.bias_vertical_forgetting_factor,
-        ),
+        ("bias_vertical_forgetting_factor", p.bias_vertical_forgetting_factor),
         ("bias_sigma_rest", p.bias_sigma_rest),
         ("rest_min_t", p.rest_min_t),
         ("rest_th_gyr", p.rest_th_gyr),
@@ -134,11 +107,7 @@ pub fn validate_params(p: &VqfParams) -> Result<(), VqfError> {
     ];
     for (name, value) in finite {
         if !value.is_finite() {
-            return Err(VqfError::BadParam {
-                name,
-                value,
-                why: "must be finite",
-            });
+            return Err(VqfError::BadParam { name, value, why: "must be finite" });
         }
     }
     if !(p.mag_rejection_factor > 0.0) {
@@ -260,9 +229,7 @@ pub struct VqfSnapshot {
 
 impl fmt::Debug for VqfSnapshot {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("VqfSnapshot")
-            .field("stats", &self.stats)
-            .finish_non_exhaustive()
+        f.debug_struct("VqfSnapshot").field("stats", &self.stats).finish_non_exhaustive()
     }
 }
 
@@ -298,11 +265,7 @@ pub struct PeriodTracking {
 
 impl Default for PeriodTracking {
     fn default() -> Self {
-        PeriodTracking {
-            enabled: true,
-            rel_threshold: 1e-4,
-            block_s: 1.0,
-        }
+        PeriodTracking { enabled: true, rel_threshold: 1e-4, block_s: 1.0 }
     }
 }
 
@@ -360,12 +323,7 @@ impl fmt::Debug for Vqf {
 
 impl Clone for Vqf {
     fn clone(&self) -> Self {
-        let mut inner = vqf_rs::VQF::new(
-            self.periods.gyr_s,
-            Some(self.periods.acc_s),
-            Some(self.periods.mag_s),
-            Some(self.params),
-        );
+        let mut inner = vqf_rs::VQF::new(self.periods.gyr_s, Some(self.periods.acc_s), Some(self.periods.mag_s), Some(self.params));
         *inner.state_mut() = *self.inner.state();
         Vqf {
             inner,
@@ -389,12 +347,7 @@ impl Vqf {
         periods.validate()?;
         validate_params(&params)?;
         Ok(Vqf {
-            inner: vqf_rs::VQF::new(
-                periods.gyr_s,
-                Some(periods.acc_s),
-                Some(periods.mag_s),
-                Some(params),
-            ),
+            inner: vqf_rs::VQF::new(periods.gyr_s, Some(periods.acc_s), Some(periods.mag_s), Some(params)),
             params,
             periods,
             max_dt: VQF_DEFAULT_MAX_DT,
@@ -406,19 +359,8 @@ impl Vqf {
 
     /// One sample: gyro (rad/s), accelerometer (m/s²), the magnetometer if it has a fresh sample,
     /// and the sample's real interval `dt` in seconds (`None`: the nominal gyro period).
-    pub fn update(
-        &mut self,
-        gyr: Vec3<f64>,
-        acc: Vec3<f64>,
-        mag: MagInput,
-        dt: Option<f64>,
-    ) -> VqfOutcome {
-        let mut out = VqfOutcome {
-            skipped: None,
-            acc_used: false,
-            mag: MagUse::NotFresh,
-            dt_clamped: false,
-        };
+    pub fn update(&mut self, gyr: Vec3<f64>, acc: Vec3<f64>, mag: MagInput, dt: Option<f64>) -> VqfOutcome {
+        let mut out = VqfOutcome { skipped: None, acc_used: false, mag: MagUse::NotFresh, dt_clamped: false };
         let given = dt;
         let dt = match dt {
             None => self.periods.gyr_s,
@@ -460,20 +402,10 @@ impl Vqf {
         }
         let s = self.inner.state();
         let q = self.inner.quat_9d();
-        if !(q.0.is_finite()
-            && q.1.is_finite()
-            && q.2.is_finite()
-            && q.3.is_finite()
-            && s.bias.iter().all(|b| b.is_finite()))
-        {
+        if !(q.0.is_finite() && q.1.is_finite() && q.2.is_finite() && q.3.is_finite() && s.bias.iter().all(|b| b.is_finite())) {
             *self.inner.state_mut() = before;
             self.stats.skipped_non_finite += 1;
-            return VqfOutcome {
-                skipped: Some(VqfSkip::NonFinite),
-                acc_used: false,
-                mag: MagUse::NotFresh,
-                dt_clamped: out.dt_clamped,
-            };
+            return VqfOutcome { skipped: Some(VqfSkip::NonFinite), acc_used: false, mag: MagUse::NotFresh, dt_clamped: out.dt_clamped };
         }
         self.stats.updates += 1;
         if !out.acc_used {
@@ -525,18 +457,13 @@ impl Vqf {
 
     pub fn bias(&self) -> GyroBias {
         let (b, sigma) = self.inner.bias_estimate();
-        GyroBias {
-            rad_s: b,
-            sigma_rad_s: sigma,
-        }
+        GyroBias { rad_s: b, sigma_rad_s: sigma }
     }
 
     /// Sets the gyro bias estimate (e.g. a calibration's start value, rad/s) and, if given, its
     /// uncertainty (rad/s). Ignored if not finite.
     pub fn set_bias(&mut self, rad_s: Vec3<f64>, sigma_rad_s: Option<f64>) -> bool {
-        if !rad_s.iter().all(|v| v.is_finite())
-            || sigma_rad_s.is_some_and(|s| !(s >= 0.0 && s.is_finite()))
-        {
+        if !rad_s.iter().all(|v| v.is_finite()) || sigma_rad_s.is_some_and(|s| !(s >= 0.0 && s.is_finite())) {
             return false;
         }
         self.inner.set_bias_estimate(rad_s, sigma_rad_s);
@@ -649,38 +576,12 @@ impl Vqf {
         if periods == self.periods || periods.validate().is_err() {
             return false;
         }
-        let mut next = vqf_rs::VQF::new(
-            periods.gyr_s,
-            Some(periods.acc_s),
-            Some(periods.mag_s),
-            Some(self.params),
-        );
+        let mut next = vqf_rs::VQF::new(periods.gyr_s, Some(periods.acc_s), Some(periods.mag_s), Some(self.params));
         let mut s = *self.inner.state();
         let (old, new) = (self.inner.coeffs(), next.coeffs());
-        adapt(
-            &s.last_acc_lp,
-            old.acc_lp_b,
-            old.acc_lp_a,
-            new.acc_lp_b,
-            new.acc_lp_a,
-            &mut s.acc_lp_state,
-        );
-        adapt(
-            &s.rest_last_gyr_lp,
-            old.rest_gyr_lp_b,
-            old.rest_gyr_lp_a,
-            new.rest_gyr_lp_b,
-            new.rest_gyr_lp_a,
-            &mut s.rest_gyr_lp_state,
-        );
-        adapt(
-            &s.rest_last_acc_lp,
-            old.rest_acc_lp_b,
-            old.rest_acc_lp_a,
-            new.rest_acc_lp_b,
-            new.rest_acc_lp_a,
-            &mut s.rest_acc_lp_state,
-        );
+        adapt(&s.last_acc_lp, old.acc_lp_b, old.acc_lp_a, new.acc_lp_b, new.acc_lp_a, &mut s.acc_lp_state);
+        adapt(&s.rest_last_gyr_lp, old.rest_gyr_lp_b, old.rest_gyr_lp_a, new.rest_gyr_lp_b, new.rest_gyr_lp_a, &mut s.rest_gyr_lp_state);
+        adapt(&s.rest_last_acc_lp, old.rest_acc_lp_b, old.rest_acc_lp_a, new.rest_acc_lp_b, new.rest_acc_lp_a, &mut s.rest_acc_lp_state);
         if self.params.mag_current_tau > 0.0 {
             adapt(
                 &s.mag_norm_dip,
@@ -703,10 +604,7 @@ impl Vqf {
     }
 
     pub fn snapshot(&self) -> VqfSnapshot {
-        VqfSnapshot {
-            state: *self.inner.state(),
-            stats: self.stats,
-        }
+        VqfSnapshot { state: *self.inner.state(), stats: self.stats }
     }
 
     /// Restores a [`snapshot`](Self::snapshot) (taken from a filter with the same periods and
@@ -730,14 +628,7 @@ impl Vqf {
 /// Keeps a second-order section's steady-state output `y` when its coefficients change (direct
 /// form II transposed: `s0 = y(1 − b0)`, `s1 = y(b2 − a2)` at steady state). A state still in
 /// its averaging start-up (NaN) is left alone.
-fn adapt<const N: usize>(
-    last_y: &[f64; N],
-    b_old: [f64; 3],
-    a_old: [f64; 2],
-    b_new: [f64; 3],
-    a_new: [f64; 2],
-    state: &mut [[f64; 2]; N],
-) {
+fn adapt<const N: usize>(last_y: &[f64; N], b_old: [f64; 3], a_old: [f64; 2], b_new: [f64; 3], a_new: [f64; 2], state: &mut [[f64; 2]; N]) {
     if state[0][0].is_nan() {
         return;
     }
@@ -771,12 +662,7 @@ impl fmt::Debug for VqfOptions {
 
 impl VqfOptions {
     pub fn new(rate_hz: f64) -> Self {
-        VqfOptions {
-            ts: 1.0 / rate_hz,
-            mag_ts: None,
-            imu_only: false,
-            params: VqfParams::default(),
-        }
+        VqfOptions { ts: 1.0 / rate_hz, mag_ts: None, imu_only: false, params: VqfParams::default() }
     }
 
     pub fn imu_only(mut self, on: bool) -> Self {
@@ -785,11 +671,7 @@ impl VqfOptions {
     }
 
     pub fn periods(&self) -> SamplePeriods {
-        SamplePeriods {
-            gyr_s: self.ts,
-            acc_s: self.ts,
-            mag_s: self.mag_ts.unwrap_or(self.ts),
-        }
+        SamplePeriods { gyr_s: self.ts, acc_s: self.ts, mag_s: self.mag_ts.unwrap_or(self.ts) }
     }
 }
 
@@ -807,25 +689,13 @@ pub struct VqfRun {
     pub stats: VqfStats,
 }
 
-pub(crate) fn check_lengths(
-    gyr: &[Vec3<f64>],
-    acc: &[Vec3<f64>],
-    mag: Option<&[Vec3<f64>]>,
-) -> Result<(), VqfError> {
+pub(crate) fn check_lengths(gyr: &[Vec3<f64>], acc: &[Vec3<f64>], mag: Option<&[Vec3<f64>]>) -> Result<(), VqfError> {
     if gyr.len() != acc.len() {
-        return Err(VqfError::Input(format!(
-            "{} gyro rows but {} accelerometer rows",
-            gyr.len(),
-            acc.len()
-        )));
+        return Err(VqfError::Input(format!("{} gyro rows but {} accelerometer rows", gyr.len(), acc.len())));
     }
     if let Some(m) = mag {
         if m.len() != gyr.len() {
-            return Err(VqfError::Input(format!(
-                "{} gyro rows but {} magnetometer rows",
-                gyr.len(),
-                m.len()
-            )));
+            return Err(VqfError::Input(format!("{} gyro rows but {} magnetometer rows", gyr.len(), m.len())));
         }
     }
     Ok(())
@@ -833,12 +703,7 @@ pub(crate) fn check_lengths(
 
 /// The online filter over a recording sampled at a fixed period, the magnetometer (when given
 /// and not `imu_only`) fresh on every row — what the reference's `VQF(Ts).updateBatch` does.
-pub fn fuse_vqf(
-    gyr: &[Vec3<f64>],
-    acc: &[Vec3<f64>],
-    mag: Option<&[Vec3<f64>]>,
-    opts: &VqfOptions,
-) -> Result<VqfRun, VqfError> {
+pub fn fuse_vqf(gyr: &[Vec3<f64>], acc: &[Vec3<f64>], mag: Option<&[Vec3<f64>]>, opts: &VqfOptions) -> Result<VqfRun, VqfError> {
     check_lengths(gyr, acc, mag)?;
     let mag = if opts.imu_only { None } else { mag };
     let mut f = Vqf::with_params(opts.periods(), opts.params)?;
@@ -878,12 +743,7 @@ mod tests {
         // (x → north = ENU y); in NWU it is the identity.
         let mut f = level();
         for _ in 0..2000 {
-            f.update(
-                [0.0; 3],
-                [0.0, 0.0, 9.81],
-                MagInput::Fresh([20.0, 0.0, -40.0]),
-                None,
-            );
+            f.update([0.0; 3], [0.0, 0.0, 9.81], MagInput::Fresh([20.0, 0.0, -40.0]), None);
         }
         let q = f.quaternion();
         assert!(q.angle_to(Quat::identity()) < 1e-6, "{q:?}");
@@ -896,12 +756,7 @@ mod tests {
     fn bad_input_is_skipped_counted_and_never_nan() {
         let mut f = level();
         for _ in 0..300 {
-            f.update(
-                [0.01, 0.0, 0.0],
-                [0.0, 0.0, 9.81],
-                MagInput::Fresh([20.0, 0.0, -40.0]),
-                None,
-            );
+            f.update([0.01, 0.0, 0.0], [0.0, 0.0, 9.81], MagInput::Fresh([20.0, 0.0, -40.0]), None);
         }
         let q0 = f.quaternion();
         let snap = f.snapshot();
@@ -923,25 +778,11 @@ mod tests {
         assert_eq!((st.skipped_bad_gyro, st.skipped_bad_dt), (2, 4));
 
         // Unusable accelerometer or magnetometer: the rest of the sample is used.
-        for acc in [
-            [0.0; 3],
-            [nan, 0.0, 9.8],
-            [inf, 0.0, 0.0],
-            [1e200, 0.0, 0.0],
-            [1e-170, 0.0, 0.0],
-        ] {
+        for acc in [[0.0; 3], [nan, 0.0, 9.8], [inf, 0.0, 0.0], [1e200, 0.0, 0.0], [1e-170, 0.0, 0.0]] {
             let o = f.update([0.0, 0.0, 0.1], acc, good_mag, None);
-            assert!(
-                o.skipped.is_none() && !o.acc_used && o.mag == MagUse::Used,
-                "{acc:?}: {o:?}"
-            );
+            assert!(o.skipped.is_none() && !o.acc_used && o.mag == MagUse::Used, "{acc:?}: {o:?}");
         }
-        for mag in [
-            [0.0; 3],
-            [nan, 1.0, 1.0],
-            [1e200, 0.0, 0.0],
-            [1e-170, 1e-170, 0.0],
-        ] {
+        for mag in [[0.0; 3], [nan, 1.0, 1.0], [1e200, 0.0, 0.0], [1e-170, 1e-170, 0.0]] {
             let o = f.update([0.0, 0.0, 0.1], good_acc, MagInput::Fresh(mag), None);
             assert!(o.acc_used && o.mag == MagUse::Unusable, "{mag:?}: {o:?}");
         }
@@ -972,21 +813,11 @@ mod tests {
 
     #[test]
     fn constructor_checks() {
-        assert!(matches!(
-            Vqf::new(SamplePeriods::uniform(0.0)),
-            Err(VqfError::BadPeriod { which: "gyro", .. })
-        ));
-        let p = SamplePeriods {
-            gyr_s: 0.005,
-            acc_s: 0.005,
-            mag_s: f64::NAN,
-        };
+        assert!(matches!(Vqf::new(SamplePeriods::uniform(0.0)), Err(VqfError::BadPeriod { which: "gyro", .. })));
+        let p = SamplePeriods { gyr_s: 0.005, acc_s: 0.005, mag_s: f64::NAN };
         let e = Vqf::new(p).unwrap_err();
         assert!(e.to_string().contains("magnetometer"), "{e}");
-        let params = VqfParams {
-            tau_acc: 0.0,
-            ..Default::default()
-        };
+        let params = VqfParams { tau_acc: 0.0, ..Default::default() };
         let e = Vqf::with_params(SamplePeriods::uniform(0.01), params).unwrap_err();
         assert!(e.to_string().contains("tau_acc"), "{e}");
         let mut f = level();
@@ -1003,26 +834,14 @@ mod tests {
     fn periods_are_tracked_from_the_given_intervals() {
         // Real gyro period 5.1 ms, nominal 5 ms; the magnetometer fresh on every frame while its
         // nominal period says 10 ms; now and then a lost frame (a 10.2 ms interval).
-        let nominal = SamplePeriods {
-            gyr_s: 0.005,
-            acc_s: 0.005,
-            mag_s: 0.010,
-        };
+        let nominal = SamplePeriods { gyr_s: 0.005, acc_s: 0.005, mag_s: 0.010 };
         let mut f = Vqf::new(nominal).unwrap();
         for k in 0..1000 {
             let dt = if k % 97 == 0 { 0.0102 } else { 0.0051 };
-            f.update(
-                [0.0, 0.0, 0.2],
-                [0.0, 0.0, 9.81],
-                MagInput::Fresh([20.0, 0.0, -40.0]),
-                Some(dt),
-            );
+            f.update([0.0, 0.0, 0.2], [0.0, 0.0, 9.81], MagInput::Fresh([20.0, 0.0, -40.0]), Some(dt));
         }
         let p = f.periods();
-        assert!(
-            (p.gyr_s - 0.0051).abs() < 1e-12 && (p.acc_s - 0.0051).abs() < 1e-12,
-            "{p:?}"
-        );
+        assert!((p.gyr_s - 0.0051).abs() < 1e-12 && (p.acc_s - 0.0051).abs() < 1e-12, "{p:?}");
         // the magnetometer's is the mean interval between the samples that arrived, gaps included
         let mean_mag = (96.0 * 0.0051 + 0.0102) / 97.0;
         assert!((p.mag_s - mean_mag).abs() < 2e-6, "{p:?}");
@@ -1030,25 +849,14 @@ mod tests {
         // A magnetometer sample on every other frame only: its period becomes 2 frames.
         let mut f = Vqf::new(SamplePeriods::uniform(0.005)).unwrap();
         for k in 0..1000 {
-            let mag = if k % 2 == 0 {
-                MagInput::Fresh([20.0, 0.0, -40.0])
-            } else {
-                MagInput::None
-            };
+            let mag = if k % 2 == 0 { MagInput::Fresh([20.0, 0.0, -40.0]) } else { MagInput::None };
             f.update([0.0; 3], [0.0, 0.0, 9.81], mag, Some(0.005));
         }
-        assert!(
-            (f.periods().mag_s - 0.010).abs() < 1e-12,
-            "{:?}",
-            f.periods()
-        );
+        assert!((f.periods().mag_s - 0.010).abs() < 1e-12, "{:?}", f.periods());
         assert!((f.periods().gyr_s - 0.005).abs() < 1e-15);
         // Without Δt, or with the tracking off, the periods stay.
         let mut f = Vqf::new(SamplePeriods::uniform(0.005)).unwrap();
-        f.set_period_tracking(PeriodTracking {
-            enabled: false,
-            ..Default::default()
-        });
+        f.set_period_tracking(PeriodTracking { enabled: false, ..Default::default() });
         let mut g = Vqf::new(SamplePeriods::uniform(0.005)).unwrap();
         for _ in 0..1000 {
             f.update([0.0; 3], [0.0, 0.0, 9.81], MagInput::None, Some(0.0051));
@@ -1064,23 +872,14 @@ mod tests {
         let mut f = level();
         for k in 0..500 {
             let t = k as f64 * 0.01;
-            f.update(
-                [0.3 * t.sin(), 0.1, -0.2],
-                [0.5, 0.2 * t.cos(), 9.7],
-                MagInput::Fresh([20.0, 3.0, -40.0]),
-                None,
-            );
+            f.update([0.3 * t.sin(), 0.1, -0.2], [0.5, 0.2 * t.cos(), 9.7], MagInput::Fresh([20.0, 3.0, -40.0]), None);
         }
         let mut g = f.clone();
         let mut h = f.clone();
         h.set_periods(SamplePeriods::uniform(0.01)).unwrap();
         for k in 0..500 {
             let t = k as f64 * 0.01;
-            let (gy, ac, ma) = (
-                [0.3 * t.cos(), 0.1, -0.2],
-                [0.5, 0.2, 9.7],
-                MagInput::Fresh([20.0, 3.0, -40.0]),
-            );
+            let (gy, ac, ma) = ([0.3 * t.cos(), 0.1, -0.2], [0.5, 0.2, 9.7], MagInput::Fresh([20.0, 3.0, -40.0]));
             f.update(gy, ac, ma, None);
             g.update(gy, ac, ma, None);
             h.update(gy, ac, ma, Some(0.01));

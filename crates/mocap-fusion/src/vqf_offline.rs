@@ -39,10 +39,7 @@
 //! [`OfflineRun`].
 
 use crate::quat::Vec3;
-use crate::vqf::{
-    check_lengths, enu_to_nwu, MagInput, PeriodTracking, SamplePeriods, Vqf, VqfError, VqfOptions,
-    VqfParams, VqfStats,
-};
+use crate::vqf::{check_lengths, enu_to_nwu, MagInput, PeriodTracking, SamplePeriods, Vqf, VqfError, VqfOptions, VqfParams, VqfStats};
 
 /// Input of [`offline_vqf`].
 #[derive(Clone, Copy, Debug, Default)]
@@ -96,11 +93,7 @@ fn inv3(m: &M3) -> M3 {
     let g = m[0][1] * m[1][2] - m[0][2] * m[1][1];
     let h = m[0][2] * m[1][0] - m[0][0] * m[1][2];
     let i = m[0][0] * m[1][1] - m[0][1] * m[1][0];
-    [
-        [a / det, d / det, g / det],
-        [b / det, e / det, h / det],
-        [c / det, f / det, i / det],
-    ]
+    [[a / det, d / det, g / det], [b / det, e / det, h / det], [c / det, f / det, i / det]]
 }
 
 fn mul3(m: &M3, v: Vec3<f64>) -> Vec3<f64> {
@@ -130,15 +123,9 @@ fn normal3(v: Vec3<f64>) -> bool {
 fn rotate(q: &[f64; 4], v: Vec3<f64>) -> Vec3<f64> {
     let [w, x, y, z] = *q;
     [
-        (1.0 - 2.0 * y * y - 2.0 * z * z) * v[0]
-            + 2.0 * v[1] * (y * x - w * z)
-            + 2.0 * v[2] * (w * y + z * x),
-        2.0 * v[0] * (w * z + x * y)
-            + v[1] * (1.0 - 2.0 * x * x - 2.0 * z * z)
-            + 2.0 * v[2] * (y * z - x * w),
-        2.0 * v[0] * (z * x - w * y)
-            + 2.0 * v[1] * (w * x + z * y)
-            + v[2] * (1.0 - 2.0 * x * x - 2.0 * y * y),
+        (1.0 - 2.0 * y * y - 2.0 * z * z) * v[0] + 2.0 * v[1] * (y * x - w * z) + 2.0 * v[2] * (w * y + z * x),
+        2.0 * v[0] * (w * z + x * y) + v[1] * (1.0 - 2.0 * x * x - 2.0 * z * z) + 2.0 * v[2] * (y * z - x * w),
+        2.0 * v[0] * (z * x - w * y) + 2.0 * v[1] * (w * x + z * y) + v[2] * (1.0 - 2.0 * x * x - 2.0 * y * y),
     ]
 }
 
@@ -168,13 +155,7 @@ fn butter2(tau: f64, ts: f64) -> ([f64; 3], [f64; 2]) {
     let c = (core::f64::consts::PI * fc * ts).tan();
     let d = c * c + core::f64::consts::SQRT_2 * c + 1.0;
     let b0 = c * c / d;
-    (
-        [b0, 2.0 * b0, b0],
-        [
-            2.0 * (c * c - 1.0) / d,
-            (1.0 - core::f64::consts::SQRT_2 * c + c * c) / d,
-        ],
-    )
+    ([b0, 2.0 * b0, b0], [2.0 * (c * c - 1.0) / d, (1.0 - core::f64::consts::SQRT_2 * c + c * c) / d])
 }
 
 /// One step of the section in direct form II transposed.
@@ -260,13 +241,7 @@ fn wrap_pi(a: f64) -> f64 {
 }
 
 /// VQF's heading filter over the rows in `rows` (in the order given), in place in the slots' δ.
-fn filter_delta(
-    slots: &mut [Slot],
-    rows: &mut dyn Iterator<Item = usize>,
-    flags: &[u8],
-    mag_ts: f64,
-    params: &VqfParams,
-) {
+fn filter_delta(slots: &mut [Slot], rows: &mut dyn Iterator<Item = usize>, flags: &[u8], mag_ts: f64, params: &VqfParams) {
     let k_mag = gain_from_tau(params.tau_mag, mag_ts);
     let mut k_init = 1.0f64;
     let mut reject_t = 0.0f64;
@@ -315,11 +290,7 @@ pub fn measure_periods(dt: &[f64], fresh: Option<&[bool]>, nominal: &SamplePerio
         }
         v.sort_by(f64::total_cmp);
         let med = v[v.len() / 2];
-        let kept: Vec<f64> = v
-            .iter()
-            .copied()
-            .filter(|x| *x >= 0.8 * med && *x <= 1.25 * med)
-            .collect();
+        let kept: Vec<f64> = v.iter().copied().filter(|x| *x >= 0.8 * med && *x <= 1.25 * med).collect();
         Some(kept.iter().sum::<f64>() / kept.len() as f64)
     };
     let mut out = *nominal;
@@ -452,10 +423,7 @@ pub fn offline_vqf_rows(
     let new_filter = |sign: f64| -> Result<Vqf, VqfError> {
         let mut v = Vqf::with_params(periods, *params)?;
         // The whole recording's periods are known here: no need to track them.
-        v.set_period_tracking(PeriodTracking {
-            enabled: false,
-            ..Default::default()
-        });
+        v.set_period_tracking(PeriodTracking { enabled: false, ..Default::default() });
         if let Some((b, sigma)) = start_bias {
             v.set_bias(b.map(|x| sign * x), Some(sigma));
         }
@@ -649,29 +617,15 @@ type CheckedInput<'a> = (Option<&'a [Vec3<f64>]>, usize, SamplePeriods);
 
 /// The input's magnetometer as the options use it (`None` for `imu_only`), its row count and the
 /// periods to run with; errors when the arrays' lengths differ.
-fn checked_input<'a>(
-    input: &OfflineInput<'a>,
-    opts: &VqfOptions,
-) -> Result<CheckedInput<'a>, VqfError> {
-    let OfflineInput {
-        gyr,
-        acc,
-        mag,
-        mag_fresh,
-        dt,
-    } = *input;
+fn checked_input<'a>(input: &OfflineInput<'a>, opts: &VqfOptions) -> Result<CheckedInput<'a>, VqfError> {
+    let OfflineInput { gyr, acc, mag, mag_fresh, dt } = *input;
     let mag = if opts.imu_only { None } else { mag };
     check_lengths(gyr, acc, mag)?;
     let n = gyr.len();
-    for (name, len) in [
-        ("mag_fresh", mag_fresh.map(|f| f.len())),
-        ("dt", dt.map(|d| d.len())),
-    ] {
+    for (name, len) in [("mag_fresh", mag_fresh.map(|f| f.len())), ("dt", dt.map(|d| d.len()))] {
         if let Some(len) = len {
             if len != n {
-                return Err(VqfError::Input(format!(
-                    "{n} gyro rows but {len} {name} rows"
-                )));
+                return Err(VqfError::Input(format!("{n} gyro rows but {len} {name} rows")));
             }
         }
     }
@@ -685,9 +639,7 @@ fn checked_input<'a>(
 /// The offline filter. Errors: arrays of different lengths, bad periods or parameters.
 pub fn offline_vqf(input: &OfflineInput<'_>, opts: &VqfOptions) -> Result<OfflineRun, VqfError> {
     let (mag, n, periods) = checked_input(input, opts)?;
-    let rows = SliceRows {
-        input: OfflineInput { mag, ..*input },
-    };
+    let rows = SliceRows { input: OfflineInput { mag, ..*input } };
     let mut out = Collect(OfflineRun {
         quat: Vec::with_capacity(n),
         quat_6d: Vec::with_capacity(n),
@@ -749,15 +701,7 @@ pub fn offline_vqf_fixed(
     mag: Option<&[Vec3<f64>]>,
     opts: &VqfOptions,
 ) -> Result<OfflineRun, VqfError> {
-    offline_vqf(
-        &OfflineInput {
-            gyr,
-            acc,
-            mag,
-            ..Default::default()
-        },
-        opts,
-    )
+    offline_vqf(&OfflineInput { gyr, acc, mag, ..Default::default() }, opts)
 }
 
 #[cfg(test)]
@@ -775,10 +719,7 @@ mod tests {
                 assert!((v - if r == c { 1.0 } else { 0.0 }).abs() < 1e-12);
             }
         }
-        assert_eq!(
-            inv3(&[[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 0.0, 1.0]]),
-            [[0.0; 3]; 3]
-        );
+        assert_eq!(inv3(&[[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 0.0, 1.0]]), [[0.0; 3]; 3]);
     }
 
     #[test]
@@ -786,18 +727,12 @@ mod tests {
         // a constant stays exactly constant; a ramp's middle is not delayed
         let mut x = vec![[2.0, -1.0, 0.5]; 500];
         filtfilt(&mut x, |v| *v, |v, y| *v = y, 0.5, 0.01);
-        assert!(x
-            .iter()
-            .all(|v| (v[0] - 2.0).abs() < 1e-12 && (v[1] + 1.0).abs() < 1e-12));
+        assert!(x.iter().all(|v| (v[0] - 2.0).abs() < 1e-12 && (v[1] + 1.0).abs() < 1e-12));
         let n = 2000;
         let mut x: Vec<[f64; 3]> = (0..n).map(|i| [i as f64 * 0.01; 3]).collect();
         filtfilt(&mut x, |v| *v, |v, y| *v = y, 0.3, 0.01);
         let mid = n / 2;
-        assert!(
-            (x[mid][0] - mid as f64 * 0.01).abs() < 1e-6,
-            "{}",
-            x[mid][0]
-        );
+        assert!((x[mid][0] - mid as f64 * 0.01).abs() < 1e-6, "{}", x[mid][0]);
     }
 
     #[test]
@@ -811,7 +746,6 @@ mod tests {
         assert_eq!(d[6][DELTA], -PI + 0.1);
         assert!((d[3][DELTA].abs() - PI).abs() < 1e-12, "{}", d[3][DELTA]);
     }
-
 
     /// Gyro, accelerometer and magnetometer rows, magnetometer fresh flags and Δt per row.
     type Input = (Vec<Vec3<f64>>, Vec<Vec3<f64>>, Vec<Vec3<f64>>, Vec<bool>, Vec<f64>);
@@ -869,16 +803,7 @@ mod tests {
         let a = vec![[0.0, 0.0, 9.8]; 3];
         let o = VqfOptions::new(100.0);
         assert!(offline_vqf_fixed(&g, &a[..2], None, &o).is_err());
-        let e = offline_vqf(
-            &OfflineInput {
-                gyr: &g,
-                acc: &a,
-                dt: Some(&[0.01; 2]),
-                ..Default::default()
-            },
-            &o,
-        )
-        .unwrap_err();
+        let e = offline_vqf(&OfflineInput { gyr: &g, acc: &a, dt: Some(&[0.01; 2]), ..Default::default() }, &o).unwrap_err();
         assert!(e.to_string().contains("dt"), "{e}");
         let r = offline_vqf_fixed(&[], &[], None, &o).unwrap();
         assert!(r.quat.is_empty());
@@ -891,10 +816,7 @@ mod tests {
         let params = opts.params;
         let mut vqf = Vqf::with_params(periods, params)?;
         // The whole recording's mean periods are known here: no need to track them.
-        vqf.set_period_tracking(PeriodTracking {
-            enabled: false,
-            ..Default::default()
-        });
+        vqf.set_period_tracking(PeriodTracking { enabled: false, ..Default::default() });
         let max_dt = vqf.max_dt();
         let row_dt = |i: usize| dt.map(|d| d[i]);
         let fresh_row = |i: usize| match mag_fresh {
@@ -938,8 +860,7 @@ mod tests {
             // uncertainty as VQF states it: Gershgorin bound of the largest eigenvalue
             let row_sum = |r: usize| p[r][0].abs() + p[r][1].abs() + p[r][2].abs();
             let bound = row_sum(0).max(row_sum(1)).max(row_sum(2));
-            bias_sigma[i] =
-                (bound.sqrt() * (core::f64::consts::PI / 100.0 / 180.0)).min(params.bias_sigma_init);
+            bias_sigma[i] = (bound.sqrt() * (core::f64::consts::PI / 100.0 / 180.0)).min(params.bias_sigma_init);
         }
         drop(p_inv);
 
@@ -949,11 +870,7 @@ mod tests {
         for i in 0..n {
             if used[i] {
                 let ts = row_dt(i).map_or(periods.gyr_s, |d| d.min(max_dt));
-                let w = [
-                    gyr[i][0] - bias[i][0],
-                    gyr[i][1] - bias[i][1],
-                    gyr[i][2] - bias[i][2],
-                ];
+                let w = [gyr[i][0] - bias[i][0], gyr[i][1] - bias[i][1], gyr[i][2] - bias[i][2]];
                 let norm = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
                 if norm > f64::EPSILON {
                     let angle = norm * ts;
@@ -1001,9 +918,7 @@ mod tests {
         // 4. heading
         let mut delta = vec![0.0; n];
         let fresh: Vec<usize> = match mag {
-            Some(m) => (0..n)
-                .filter(|&i| fresh_row(i) && normal3(m[i]) && used[i])
-                .collect(),
+            Some(m) => (0..n).filter(|&i| fresh_row(i) && normal3(m[i]) && used[i]).collect(),
             None => Vec::new(),
         };
         if let Some(m) = mag {
@@ -1011,20 +926,8 @@ mod tests {
                 let e = rotate(&quat_6d[i], m[i]);
                 delta[i] = e[0].atan2(e[1]);
             }
-            old_filter_delta(
-                &mut delta,
-                &mut fresh.iter().copied(),
-                &dist,
-                periods.mag_s,
-                &params,
-            );
-            old_filter_delta(
-                &mut delta,
-                &mut fresh.iter().rev().copied(),
-                &dist,
-                periods.mag_s,
-                &params,
-            );
+            old_filter_delta(&mut delta, &mut fresh.iter().copied(), &dist, periods.mag_s, &params);
+            old_filter_delta(&mut delta, &mut fresh.iter().rev().copied(), &dist, periods.mag_s, &params);
             old_interpolate_between(&mut delta, &fresh);
         }
         let mut quat = Vec::with_capacity(n);
@@ -1040,26 +943,11 @@ mod tests {
             quat.push(to_nwu(q9));
             q6_out.push(to_nwu(q6));
         }
-        Ok(OfflineRun {
-            quat,
-            quat_6d: q6_out,
-            delta,
-            bias,
-            bias_sigma,
-            rest,
-            mag_disturbance: dist,
-            stats,
-        })
+        Ok(OfflineRun { quat, quat_6d: q6_out, delta, bias, bias_sigma, rest, mag_disturbance: dist, stats })
     }
 
     /// VQF's heading filter over the rows in `rows` (in the order given), in place in `delta`.
-    fn old_filter_delta(
-        delta: &mut [f64],
-        rows: &mut dyn Iterator<Item = usize>,
-        dist: &[bool],
-        mag_ts: f64,
-        params: &VqfParams,
-    ) {
+    fn old_filter_delta(delta: &mut [f64], rows: &mut dyn Iterator<Item = usize>, dist: &[bool], mag_ts: f64, params: &VqfParams) {
         let k_mag = gain_from_tau(params.tau_mag, mag_ts);
         let mut k_init = 1.0f64;
         let mut reject_t = 0.0f64;

@@ -41,11 +41,7 @@ fn read_cases(dir: &Path) -> Vec<Case> {
                 "imu" => false,
                 k => panic!("unknown kind {k}"),
             };
-            Case {
-                name: f[0].to_string(),
-                marg,
-                beta: f[2].parse().unwrap(),
-            }
+            Case { name: f[0].to_string(), marg, beta: f[2].parse().unwrap() }
         })
         .collect()
 }
@@ -85,11 +81,7 @@ fn check_case(dir: &Path, case: &Case) -> Summary {
         if gyr == [0.0, 0.0, 0.0] {
             s.zero_gyro_rows += 1; // ahrs: q unchanged
         } else {
-            let k = if case.marg {
-                f.update_marg(gyr, acc, v3(7, i), dt)
-            } else {
-                f.update_imu(gyr, acc, dt)
-            };
+            let k = if case.marg { f.update_marg(gyr, acc, v3(7, i), dt) } else { f.update_imu(gyr, acc, dt) };
             match k {
                 UpdateKind::Imu if case.marg => s.imu_fallback_rows += 1,
                 UpdateKind::GyroOnly => s.gyro_only_rows += 1,
@@ -114,9 +106,7 @@ fn check_case(dir: &Path, case: &Case) -> Summary {
                 e
             );
         }
-        s.total_rotation_deg += Quat::from(q_ref(i - 1))
-            .angle_to(Quat::from(theirs))
-            .to_degrees();
+        s.total_rotation_deg += Quat::from(q_ref(i - 1)).angle_to(Quat::from(theirs)).to_degrees();
         s.rows += 1;
     }
     s
@@ -130,24 +120,12 @@ fn check_dir(dir: &Path, label: &str) {
         let s = check_case(dir, case);
         println!("{label} {:<16} {:?}", case.name, s);
         // The reference data must exercise the motion and the special rows it claims to.
-        assert!(
-            s.total_rotation_deg > 30.0,
-            "{}: hardly any motion",
-            case.name
-        );
+        assert!(s.total_rotation_deg > 30.0, "{}: hardly any motion", case.name);
         assert!(s.zero_gyro_rows >= 1, "{}: no zero-gyro row", case.name);
         if case.name.ends_with("_step") || case.name.contains("_step_") {
-            assert!(
-                s.gyro_only_rows >= 1,
-                "{}: no zero-accelerometer row",
-                case.name
-            );
+            assert!(s.gyro_only_rows >= 1, "{}: no zero-accelerometer row", case.name);
             if case.marg {
-                assert!(
-                    s.imu_fallback_rows >= 1,
-                    "{}: no zero-magnetometer row",
-                    case.name
-                );
+                assert!(s.imu_fallback_rows >= 1, "{}: no zero-magnetometer row", case.name);
             }
         }
         any_imu |= !case.marg;
@@ -162,16 +140,10 @@ fn matches_committed_ahrs_reference() {
 }
 
 fn python_with_ahrs() -> Option<String> {
-    let candidates: Vec<String> = std::env::var("AHRS_PYTHON")
-        .into_iter()
-        .chain(["python3".to_string()])
-        .collect();
+    let candidates: Vec<String> = std::env::var("AHRS_PYTHON").into_iter().chain(["python3".to_string()]).collect();
     for py in candidates {
         let ok = Command::new(&py)
-            .args([
-                "-c",
-                "import ahrs, numpy, sys; sys.exit(0 if ahrs.__version__ == '0.4.0' else 3)",
-            ])
+            .args(["-c", "import ahrs, numpy, sys; sys.exit(0 if ahrs.__version__ == '0.4.0' else 3)"])
             .output()
             .map(|o| o.status.success())
             .unwrap_or(false);
@@ -187,11 +159,7 @@ fn read_numbers(path: &Path) -> Vec<Vec<f64>> {
         .unwrap()
         .lines()
         .skip(1)
-        .map(|l| {
-            l.split(',')
-                .map(|v| v.parse::<f64>().unwrap_or(f64::NAN))
-                .collect()
-        })
+        .map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap_or(f64::NAN)).collect())
         .collect()
 }
 
@@ -207,12 +175,7 @@ fn matches_freshly_generated_ahrs_reference() {
     };
     let out = std::env::temp_dir().join(format!("mocap-fusion-ahrs-{}", std::process::id()));
     let script = ref_dir().join("gen_ahrs_ref.py");
-    let o = Command::new(&py)
-        .arg(&script)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .expect("run python");
+    let o = Command::new(&py).arg(&script).arg("--out").arg(&out).output().expect("run python");
     assert!(
         o.status.success(),
         "{} failed:\n{}\n{}",
@@ -227,21 +190,11 @@ fn matches_freshly_generated_ahrs_reference() {
     for case in read_cases(&ref_dir()) {
         let a = read_numbers(&ref_dir().join(format!("{}.csv", case.name)));
         let b = read_numbers(&out.join(format!("{}.csv", case.name)));
-        assert_eq!(
-            a.len(),
-            b.len(),
-            "{}: row count differs from the committed file",
-            case.name
-        );
+        assert_eq!(a.len(), b.len(), "{}: row count differs from the committed file", case.name);
         for (i, (ra, rb)) in a.iter().zip(&b).enumerate() {
             assert_eq!(ra.len(), rb.len());
             for (x, y) in ra.iter().zip(rb) {
-                assert!(
-                    (x - y).abs() <= 1e-12,
-                    "{}: row {} differs from the committed file: {x} vs {y}",
-                    case.name,
-                    i + 1
-                );
+                assert!((x - y).abs() <= 1e-12, "{}: row {} differs from the committed file: {x} vs {y}", case.name, i + 1);
             }
         }
     }

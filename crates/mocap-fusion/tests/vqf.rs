@@ -3,8 +3,8 @@
 
 use mocap_fusion::synth::{DEFAULT_FIELD_NWU, STANDARD_GRAVITY};
 use mocap_fusion::{
-    offline_vqf, offline_vqf_fixed, ImuSynth, MagInput, OfflineInput, PeriodTracking, Quat,
-    SamplePeriods, SynthConfig, Vec3, Vqf, VqfOptions,
+    offline_vqf, offline_vqf_fixed, ImuSynth, MagInput, OfflineInput, PeriodTracking, Quat, SamplePeriods, SynthConfig, Vec3, Vqf,
+    VqfOptions,
 };
 
 fn deg(q: Quat<f64>, r: Quat<f64>) -> f64 {
@@ -20,20 +20,9 @@ fn incl_deg(q: Quat<f64>, truth: Quat<f64>) -> f64 {
 }
 
 /// Samples of a synthetic sensor following `truth` at `hz` for `secs`: (gyr, acc, mag, truth).
-type Recording = (
-    Vec<Vec3<f64>>,
-    Vec<Vec3<f64>>,
-    Vec<Vec3<f64>>,
-    Vec<Quat<f64>>,
-);
+type Recording = (Vec<Vec3<f64>>, Vec<Vec3<f64>>, Vec<Vec3<f64>>, Vec<Quat<f64>>);
 
-fn record(
-    cfg: SynthConfig,
-    seed: u64,
-    truth: impl Fn(f64) -> Quat<f64>,
-    secs: f64,
-    hz: f64,
-) -> Recording {
+fn record(cfg: SynthConfig, seed: u64, truth: impl Fn(f64) -> Quat<f64>, secs: f64, hz: f64) -> Recording {
     let mut syn = ImuSynth::new(cfg, seed);
     let dt = 1.0 / hz;
     let n = (secs * hz).round() as usize;
@@ -56,13 +45,9 @@ fn gravity_gives_roll_and_pitch_and_the_field_gives_heading_in_nwu() {
     // Includes exactly upside down (roll 180°): vqf-rs's start-up step for an accelerometer
     // within 0.0001° of straight down differs from the C++ reference ([0,1,0,1] instead of
     // [0,1,0,0]); the next sample corrects it, as this case shows.
-    for (roll, pitch, yaw) in [
-        (30.0f64, 0.0f64, 0.0f64),
-        (0.0, -40.0, 40.0),
-        (-120.0, 25.0, -100.0),
-        (170.0, -70.0, 10.0),
-        (180.0, 0.0, 0.0),
-    ] {
+    for (roll, pitch, yaw) in
+        [(30.0f64, 0.0f64, 0.0f64), (0.0, -40.0, 40.0), (-120.0, 25.0, -100.0), (170.0, -70.0, 10.0), (180.0, 0.0, 0.0)]
+    {
         let q_true = Quat::from_euler_zyx(roll.to_radians(), pitch.to_radians(), yaw.to_radians());
         let (g, a, m, _) = record(SynthConfig::ideal(), 1, |_| q_true, 20.0, 100.0);
         let mut f6 = Vqf::new(SamplePeriods::uniform(0.01)).unwrap();
@@ -74,14 +59,8 @@ fn gravity_gives_roll_and_pitch_and_the_field_gives_heading_in_nwu() {
         }
         let e6 = incl_deg(f6.quaternion(), q_true);
         let e9 = deg(f9.quaternion(), q_true);
-        assert!(
-            e6 < 0.01,
-            "roll {roll} pitch {pitch}: 6D inclination off by {e6}°"
-        );
-        assert!(
-            e9 < 0.01,
-            "roll {roll} pitch {pitch} yaw {yaw}: 9D off by {e9}°"
-        );
+        assert!(e6 < 0.01, "roll {roll} pitch {pitch}: 6D inclination off by {e6}°");
+        assert!(e9 < 0.01, "roll {roll} pitch {pitch} yaw {yaw}: 9D off by {e9}°");
         assert!(f9.rest_detected(), "a still sensor is at rest");
     }
     // Sign check: a level sensor turned +40° about up (counter-clockwise seen from above) has
@@ -121,12 +100,7 @@ fn a_constant_rate_is_integrated() {
     for _ in 0..200 {
         f.update([0.0, 0.0, w], [0.0; 3], MagInput::None, None);
     }
-    let turned = deg(
-        f.quaternion(),
-        Vqf::new(SamplePeriods::uniform(0.005))
-            .unwrap()
-            .quaternion(),
-    );
+    let turned = deg(f.quaternion(), Vqf::new(SamplePeriods::uniform(0.005)).unwrap().quaternion());
     assert!((turned - 90.0).abs() < 1e-9, "{turned}");
     assert_eq!(f.stats().acc_unusable, 200);
 }
@@ -156,56 +130,31 @@ fn gyro_bias_converges_at_rest() {
         }
     }
     let t_rest = rest_from.expect("rest detected");
-    assert!(
-        (1.4..3.0).contains(&t_rest),
-        "rest after {t_rest} s (VQF needs 1.5 s)"
-    );
+    assert!((1.4..3.0).contains(&t_rest), "rest after {t_rest} s (VQF needs 1.5 s)");
     let b = f.bias();
     for k in 0..3 {
         let err = (b.rad_s[k] - true_bias[k]).to_degrees().abs();
-        assert!(
-            err < 0.01,
-            "axis {k}: bias {:?} °/s vs true {:?}",
-            b.deg_s(),
-            true_bias.map(f64::to_degrees)
-        );
+        assert!(err < 0.01, "axis {k}: bias {:?} °/s vs true {:?}", b.deg_s(), true_bias.map(f64::to_degrees));
     }
-    assert!(
-        b.sigma_rad_s < 0.2 * sigma0,
-        "σ {} → {}",
-        sigma0,
-        b.sigma_rad_s
-    );
+    assert!(b.sigma_rad_s < 0.2 * sigma0, "σ {} → {}", sigma0, b.sigma_rad_s);
     // The estimate is used: a still sensor with a 0.3 °/s bias does not turn.
-    assert!(
-        deg(f.quaternion(), q_true) < 0.5,
-        "{}",
-        deg(f.quaternion(), q_true)
-    );
+    assert!(deg(f.quaternion(), q_true) < 0.5, "{}", deg(f.quaternion(), q_true));
 }
 
 #[test]
 fn offline_is_at_least_as_good_as_online_and_never_nan() {
     // Slow wobble plus a turn, realistic noise and bias, 40 s at 100 Hz.
-    let truth = |t: f64| {
-        Quat::from_axis_angle([0.0, 0.0, 1.0], 0.4 * t)
-            * Quat::from_axis_angle([1.0, 0.0, 0.0], 0.5 * (0.7 * t).sin())
-    };
+    let truth = |t: f64| Quat::from_axis_angle([0.0, 0.0, 1.0], 0.4 * t) * Quat::from_axis_angle([1.0, 0.0, 0.0], 0.5 * (0.7 * t).sin());
     let (g, a, m, tq) = record(SynthConfig::mpu9250(), 4, truth, 40.0, 100.0);
     let opts = VqfOptions::new(100.0);
     let on = mocap_fusion::fuse_vqf(&g, &a, Some(&m), &opts).unwrap();
     let off = offline_vqf_fixed(&g, &a, Some(&m), &opts).unwrap();
     let rms = |q: &[[f64; 4]]| {
-        let s: f64 = (500..q.len())
-            .map(|i| deg(Quat::from(q[i]), tq[i]).powi(2))
-            .sum();
+        let s: f64 = (500..q.len()).map(|i| deg(Quat::from(q[i]), tq[i]).powi(2)).sum();
         (s / (q.len() - 500) as f64).sqrt()
     };
     let (e_on, e_off) = (rms(&on.quat), rms(&off.quat));
-    assert!(
-        e_off <= e_on + 0.05 && e_off < 1.0,
-        "online {e_on}°, offline {e_off}°"
-    );
+    assert!(e_off <= e_on + 0.05 && e_off < 1.0, "online {e_on}°, offline {e_off}°");
     // Bad rows: NaN gyro, zero accelerometer, NaN magnetometer, a zero Δt.
     let (mut g2, mut a2, mut m2) = (g.clone(), a.clone(), m.clone());
     let mut dt = vec![0.01; g.len()];
@@ -213,48 +162,20 @@ fn offline_is_at_least_as_good_as_online_and_never_nan() {
     a2[200] = [0.0; 3];
     m2[300] = [f64::NAN, 0.0, 0.0];
     dt[400] = 0.0;
-    let off2 = offline_vqf(
-        &OfflineInput {
-            gyr: &g2,
-            acc: &a2,
-            mag: Some(&m2),
-            mag_fresh: None,
-            dt: Some(&dt),
-        },
-        &opts,
-    )
-    .unwrap();
+    let off2 = offline_vqf(&OfflineInput { gyr: &g2, acc: &a2, mag: Some(&m2), mag_fresh: None, dt: Some(&dt) }, &opts).unwrap();
     assert!(off2.quat.iter().flatten().all(|v| v.is_finite()));
     assert!(off2.bias.iter().flatten().all(|v| v.is_finite()));
     assert_eq!(off2.stats.skipped_bad_gyro, 1);
     assert_eq!(off2.stats.skipped_bad_dt, 1);
     assert_eq!(off2.stats.acc_unusable, 1);
     assert_eq!(off2.stats.mag_unusable, 1);
-    assert!(
-        rms(&off2.quat) < e_off + 0.05,
-        "{} vs {e_off}",
-        rms(&off2.quat)
-    );
+    assert!(rms(&off2.quat) < e_off + 0.05, "{} vs {e_off}", rms(&off2.quat));
     // The magnetometer on every other row only (100 Hz gyro, 50 Hz magnetometer).
     let fresh: Vec<bool> = (0..g.len()).map(|i| i % 2 == 0).collect();
     let mut o = opts;
     o.mag_ts = Some(0.02);
-    let off3 = offline_vqf(
-        &OfflineInput {
-            gyr: &g,
-            acc: &a,
-            mag: Some(&m),
-            mag_fresh: Some(&fresh),
-            dt: None,
-        },
-        &o,
-    )
-    .unwrap();
-    assert!(
-        rms(&off3.quat) < e_off + 0.1,
-        "{} vs {e_off}",
-        rms(&off3.quat)
-    );
+    let off3 = offline_vqf(&OfflineInput { gyr: &g, acc: &a, mag: Some(&m), mag_fresh: Some(&fresh), dt: None }, &o).unwrap();
+    assert!(rms(&off3.quat) < e_off + 0.1, "{} vs {e_off}", rms(&off3.quat));
 }
 
 /// The orientation error of `f` against `reference`, both run over the same samples; `feed`
@@ -284,39 +205,21 @@ fn compare_runs(
 /// A unit whose real period is `ts_true` while the filter is built with a period off by
 /// `ratio`; the reference is the filter built with the true period (vqf-rs, bit-identical to
 /// the authors' VQF: tests/vqf_reference.rs).
-fn drift_case(
-    name: &str,
-    g: &[Vec3<f64>],
-    a: &[Vec3<f64>],
-    m: &[Vec3<f64>],
-    ts_true: f64,
-    ratios: &[f64],
-) {
+fn drift_case(name: &str, g: &[Vec3<f64>], a: &[Vec3<f64>], m: &[Vec3<f64>], ts_true: f64, ratios: &[f64]) {
     for &ratio in ratios {
         let ts_nom = ts_true * ratio;
         let reference = || Vqf::new(SamplePeriods::uniform(ts_true)).unwrap();
         let nominal = || Vqf::new(SamplePeriods::uniform(ts_nom)).unwrap();
         let untracked = || {
             let mut f = nominal();
-            f.set_period_tracking(PeriodTracking {
-                enabled: false,
-                ..Default::default()
-            });
+            f.set_period_tracking(PeriodTracking { enabled: false, ..Default::default() });
             f
         };
-        let ignored = compare_runs(g, a, m, &mut reference(), &mut nominal(), |_, _, g| {
-            (g, None)
-        });
-        let scaled = compare_runs(g, a, m, &mut reference(), &mut nominal(), |_, _, g| {
-            (g.map(|v| v * ts_true / ts_nom), None)
-        });
-        let integrated = compare_runs(g, a, m, &mut reference(), &mut untracked(), |_, _, g| {
-            (g, Some(ts_true))
-        });
+        let ignored = compare_runs(g, a, m, &mut reference(), &mut nominal(), |_, _, g| (g, None));
+        let scaled = compare_runs(g, a, m, &mut reference(), &mut nominal(), |_, _, g| (g.map(|v| v * ts_true / ts_nom), None));
+        let integrated = compare_runs(g, a, m, &mut reference(), &mut untracked(), |_, _, g| (g, Some(ts_true)));
         let mut tracked_f = nominal();
-        let tracked = compare_runs(g, a, m, &mut reference(), &mut tracked_f, |_, _, g| {
-            (g, Some(ts_true))
-        });
+        let tracked = compare_runs(g, a, m, &mut reference(), &mut tracked_f, |_, _, g| (g, Some(ts_true)));
         let exact = compare_runs(g, a, m, &mut reference(), &mut nominal(), |f, i, g| {
             if i == 0 {
                 f.set_periods(SamplePeriods::uniform(ts_true)).unwrap();
@@ -327,26 +230,22 @@ fn drift_case(
             "{name}, period {ratio} × the true one; max/mean ° vs the filter at the true rate: Δt ignored {:.4}/{:.4}, \
              gyro scaled by Δt/Ts {:.4}/{:.4}, Δt integrated {:.4}/{:.4}, Δt integrated + periods tracked (default) \
              {:.4}/{:.5} ({} retunes), periods set before the first sample: bit-identical {}",
-            ignored.0, ignored.1, scaled.0, scaled.1, integrated.0, integrated.1, tracked.0, tracked.1,
-            tracked_f.stats().retunes, exact.2
+            ignored.0,
+            ignored.1,
+            scaled.0,
+            scaled.1,
+            integrated.0,
+            integrated.1,
+            tracked.0,
+            tracked.1,
+            tracked_f.stats().retunes,
+            exact.2
         );
-        assert!(
-            exact.2,
-            "{name}: periods set at the start = the true-rate filter, bit for bit"
-        );
+        assert!(exact.2, "{name}: periods set at the start = the true-rate filter, bit for bit");
         let p = tracked_f.periods();
-        assert!(
-            (p.gyr_s / ts_true - 1.0).abs() < 1e-9 && (p.mag_s / ts_true - 1.0).abs() < 1e-9,
-            "{p:?}"
-        );
-        assert!(
-            tracked.1 < 0.01 * ignored.1 && tracked.1 < 0.005 && tracked.0 < 0.05,
-            "{name}: {tracked:?} vs ignored {ignored:?}"
-        );
-        assert!(
-            tracked.1 < 0.2 * integrated.1.max(1e-3),
-            "{name}: {tracked:?} vs integrated {integrated:?}"
-        );
+        assert!((p.gyr_s / ts_true - 1.0).abs() < 1e-9 && (p.mag_s / ts_true - 1.0).abs() < 1e-9, "{p:?}");
+        assert!(tracked.1 < 0.01 * ignored.1 && tracked.1 < 0.005 && tracked.0 < 0.05, "{name}: {tracked:?} vs ignored {ignored:?}");
+        assert!(tracked.1 < 0.2 * integrated.1.max(1e-3), "{name}: {tracked:?} vs integrated {integrated:?}");
     }
 }
 
@@ -354,33 +253,22 @@ fn drift_case(
 fn clock_drift_the_real_interval_is_integrated() {
     // Synthetic: turns, tilts and pauses at 200 Hz for 60 s with MPU-9250-like noise and bias.
     let truth = |t: f64| {
-        let s = if (t % 12.0) < 8.0 {
-            t
-        } else {
-            8.0 * (t / 12.0).floor() + 8.0
-        };
-        Quat::from_axis_angle([0.0, 0.0, 1.0], 1.5 * (0.3 * s).sin())
-            * Quat::from_axis_angle([0.0, 1.0, 0.0], 0.8 * (0.5 * s).sin())
+        let s = if (t % 12.0) < 8.0 { t } else { 8.0 * (t / 12.0).floor() + 8.0 };
+        Quat::from_axis_angle([0.0, 0.0, 1.0], 1.5 * (0.3 * s).sin()) * Quat::from_axis_angle([0.0, 1.0, 0.0], 0.8 * (0.5 * s).sin())
     };
     let (g, a, m, _) = record(SynthConfig::mpu9250(), 5, truth, 60.0, 200.0);
     drift_case("synthetic", &g, &a, &m, 0.005, &[1.02, 0.98, 1.001]);
     // BROAD trials when present (fast rotation and a magnet).
     let Some(dir) = mocap_fusion::broad_dir() else {
-        println!(
-            "SKIPPED the BROAD part: no BROAD data (set BROAD_DIR or provide ../shared/data/broad)"
-        );
+        println!("SKIPPED the BROAD part: no BROAD data (set BROAD_DIR or provide ../shared/data/broad)");
         return;
     };
     // (a slow clock on the fast trial, a fast one next to the magnet; both 2 % off)
-    for (trial, ratio) in [
-        ("07_undisturbed_fast_rotation_B", 1.02),
-        ("29_disturbed_stationary_magnet_B", 0.98),
-    ] {
+    for (trial, ratio) in [("07_undisturbed_fast_rotation_B", 1.02), ("29_disturbed_stationary_magnet_B", 0.98)] {
         let (g, a, m) = read_broad(&dir.join(format!("{trial}.csv.gz")));
         drift_case(trial, &g, &a, &m, 7.0 / 2000.0, &[ratio]);
     }
 }
-
 
 type Imu = (Vec<Vec3<f64>>, Vec<Vec3<f64>>, Vec<Vec3<f64>>);
 

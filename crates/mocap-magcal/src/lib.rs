@@ -60,9 +60,7 @@ pub struct MagCal {
 /// Why a fit failed.
 #[derive(Debug, thiserror::Error)]
 pub enum FitError {
-    #[error(
-        "{0} samples: need at least {MIN_SAMPLES} (wave the sensor in a figure 8 for 20-30 s)"
-    )]
+    #[error("{0} samples: need at least {MIN_SAMPLES} (wave the sensor in a figure 8 for 20-30 s)")]
     TooFewSamples(usize),
     #[error("a sample is not finite")]
     NotFinite,
@@ -74,33 +72,15 @@ pub enum FitError {
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: empty file (expected a header row naming mag_x,mag_y,mag_z)")]
     Empty { path: PathBuf },
     #[error("{path}:{line}: header has no column `{column}` (need mag_x,mag_y,mag_z)")]
-    MissingColumn {
-        path: PathBuf,
-        line: usize,
-        column: &'static str,
-    },
+    MissingColumn { path: PathBuf, line: usize, column: &'static str },
     #[error("{path}:{line}: {got} fields, the header has {expected}")]
-    FieldCount {
-        path: PathBuf,
-        line: usize,
-        expected: usize,
-        got: usize,
-    },
+    FieldCount { path: PathBuf, line: usize, expected: usize, got: usize },
     #[error("{path}:{line}: column {column} ({name}): `{value}` is not a finite number")]
-    BadValue {
-        path: PathBuf,
-        line: usize,
-        column: usize,
-        name: String,
-        value: String,
-    },
+    BadValue { path: PathBuf, line: usize, column: usize, name: String, value: String },
     #[error("{path}: {source}")]
     Fit { path: PathBuf, source: FitError },
 }
@@ -122,11 +102,7 @@ impl MagCal {
 
     /// `soft · (m − offset)`.
     pub fn apply(&self, m: [f64; 3]) -> [f64; 3] {
-        let d = [
-            m[0] - self.offset[0],
-            m[1] - self.offset[1],
-            m[2] - self.offset[2],
-        ];
+        let d = [m[0] - self.offset[0], m[1] - self.offset[1], m[2] - self.offset[2]];
         let s = &self.soft;
         [
             s[0][0] * d[0] + s[0][1] * d[1] + s[0][2] * d[2],
@@ -157,11 +133,7 @@ pub fn c_header(cals: [&MagCal; 2]) -> String {
     s.push_str(" * copy to firmware/sou/mag_cal.h and rebuild. */\n");
     s.push_str("#ifndef SOU_MAG_CAL_H\n#define SOU_MAG_CAL_H\n#define MAG_CAL_VERSION 1\n");
     for (k, c) in cals.iter().enumerate() {
-        let node = if k == 0 {
-            "0x68 (AD0 -> GND, node NX_0)"
-        } else {
-            "0x69 (AD0 -> 3V3, node NX_1)"
-        };
+        let node = if k == 0 { "0x68 (AD0 -> GND, node NX_0)" } else { "0x69 (AD0 -> 3V3, node NX_1)" };
         s.push_str(&format!(
             "/* sensor {k}: MPU-9250 at {node}; {} samples, field {:.3}, semi-axes {:.3} {:.3} {:.3},\n * magnitude spread (std/mean) {:.3} % raw -> {:.3} % corrected */\n",
             c.samples,
@@ -178,20 +150,8 @@ pub fn c_header(cals: [&MagCal; 2]) -> String {
             c_float(c.offset[1]),
             c_float(c.offset[2])
         ));
-        let row = |r: &[f64; 3]| {
-            format!(
-                "{{ {}, {}, {} }}",
-                c_float(r[0]),
-                c_float(r[1]),
-                c_float(r[2])
-            )
-        };
-        s.push_str(&format!(
-            "#define MAG_CAL_{k}_SOFT {{ {}, {}, {} }}\n",
-            row(&c.soft[0]),
-            row(&c.soft[1]),
-            row(&c.soft[2])
-        ));
+        let row = |r: &[f64; 3]| format!("{{ {}, {}, {} }}", c_float(r[0]), c_float(r[1]), c_float(r[2]));
+        s.push_str(&format!("#define MAG_CAL_{k}_SOFT {{ {}, {}, {} }}\n", row(&c.soft[0]), row(&c.soft[1]), row(&c.soft[2])));
     }
     s.push_str("#endif\n");
     s
@@ -202,11 +162,7 @@ fn magnitude_stats(v: impl Iterator<Item = f64>) -> (f64, f64) {
     let n = m.len() as f64;
     let mean = m.iter().sum::<f64>() / n;
     let var = m.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / n;
-    let (lo, hi) = m
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
-            (a.min(x), b.max(x))
-        });
+    let (lo, hi) = m.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
     (var.sqrt() / mean, (hi - lo) / mean)
 }
 
@@ -226,12 +182,7 @@ pub fn fit(samples: &[[f64; 3]]) -> Result<MagCal, FitError> {
             mu[i] += s[i] / n as f64;
         }
     }
-    let rms = (samples
-        .iter()
-        .map(|s| (0..3).map(|i| (s[i] - mu[i]).powi(2)).sum::<f64>())
-        .sum::<f64>()
-        / n as f64)
-        .sqrt();
+    let rms = (samples.iter().map(|s| (0..3).map(|i| (s[i] - mu[i]).powi(2)).sum::<f64>()).sum::<f64>() / n as f64).sqrt();
     if !(rms > 0.0) {
         return Err(FitError::NotAnEllipsoid("all samples are equal".into()));
     }
@@ -240,17 +191,7 @@ pub fn fit(samples: &[[f64; 3]]) -> Result<MagCal, FitError> {
         let x = (s[0] - mu[0]) / rms;
         let y = (s[1] - mu[1]) / rms;
         let z = (s[2] - mu[2]) / rms;
-        let row = [
-            x * x,
-            y * y,
-            z * z,
-            2.0 * y * z,
-            2.0 * x * z,
-            2.0 * x * y,
-            2.0 * x,
-            2.0 * y,
-            2.0 * z,
-        ];
+        let row = [x * x, y * y, z * z, 2.0 * y * z, 2.0 * x * z, 2.0 * x * y, 2.0 * x, 2.0 * y, 2.0 * z];
         for (c, v) in row.iter().enumerate() {
             d[(r, c)] = *v;
         }
@@ -265,20 +206,14 @@ pub fn fit(samples: &[[f64; 3]]) -> Result<MagCal, FitError> {
             smax / smin
         )));
     }
-    let v = svd
-        .solve(&ones, 1e-14)
-        .map_err(|e| FitError::NotAnEllipsoid(e.to_string()))?;
+    let v = svd.solve(&ones, 1e-14).map_err(|e| FitError::NotAnEllipsoid(e.to_string()))?;
     let a = Matrix3::new(v[0], v[5], v[4], v[5], v[1], v[3], v[4], v[3], v[2]);
     let u = Vector3::new(v[6], v[7], v[8]);
-    let a_inv = a
-        .try_inverse()
-        .ok_or_else(|| FitError::NotAnEllipsoid("singular quadric".into()))?;
+    let a_inv = a.try_inverse().ok_or_else(|| FitError::NotAnEllipsoid("singular quadric".into()))?;
     let c = -(a_inv * u);
     let k = 1.0 + (c.transpose() * a * c)[(0, 0)];
     if !(k > 0.0) {
-        return Err(FitError::NotAnEllipsoid(
-            "the fitted quadric is not an ellipsoid".into(),
-        ));
+        return Err(FitError::NotAnEllipsoid("the fitted quadric is not an ellipsoid".into()));
     }
     let m = a / k; // in conditioned coordinates
     let eig = SymmetricEigen::new(m);
@@ -293,10 +228,7 @@ pub fn fit(samples: &[[f64; 3]]) -> Result<MagCal, FitError> {
     let field = (radii[0] * radii[1] * radii[2]).cbrt();
     radii.sort_by(|a, b| b.partial_cmp(a).unwrap());
     if radii[0] / radii[2] > 10.0 {
-        return Err(FitError::NotAnEllipsoid(format!(
-            "semi-axes {:.3} / {:.3} differ more than 10x",
-            radii[0], radii[2]
-        )));
+        return Err(FitError::NotAnEllipsoid(format!("semi-axes {:.3} / {:.3} differ more than 10x", radii[0], radii[2])));
     }
     // soft = field · M_x^½ = field/rms · Q diag(√λ) Qᵀ
     let sqrt_l = Matrix3::from_diagonal(&eig.eigenvalues.map(|l| l.sqrt()));
@@ -321,68 +253,42 @@ pub fn fit(samples: &[[f64; 3]]) -> Result<MagCal, FitError> {
     }));
     cal.spread_rel_std = s;
     cal.spread_rel_range = r;
-    cal.raw_rel_std = magnitude_stats(
-        samples
-            .iter()
-            .map(|s| (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt()),
-    )
-    .0;
+    cal.raw_rel_std = magnitude_stats(samples.iter().map(|s| (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt())).0;
     Ok(cal)
 }
 
 /// Reads `mag_x,mag_y,mag_z` from a CSV file (see the crate docs).
 pub fn read_samples(path: impl AsRef<Path>) -> Result<Vec<[f64; 3]>, Error> {
     let path = path.as_ref();
-    let text = std::fs::read(path).map_err(|source| Error::Io {
-        path: path.into(),
-        source,
-    })?;
+    let text = std::fs::read(path).map_err(|source| Error::Io { path: path.into(), source })?;
     let text = String::from_utf8_lossy(&text);
     let mut lines = text
         .lines()
         .enumerate()
         .map(|(i, l)| (i + 1, l.trim_end_matches('\r')))
         .filter(|(_, l)| !l.trim().is_empty() && !l.starts_with('#'));
-    let (hline, header) = lines
-        .next()
-        .ok_or_else(|| Error::Empty { path: path.into() })?;
+    let (hline, header) = lines.next().ok_or_else(|| Error::Empty { path: path.into() })?;
     let names: Vec<&str> = header.split(',').map(|s| s.trim()).collect();
     let mut idx = [0usize; 3];
     for (k, col) in ["mag_x", "mag_y", "mag_z"].into_iter().enumerate() {
-        idx[k] = names
-            .iter()
-            .position(|n| *n == col)
-            .ok_or(Error::MissingColumn {
-                path: path.into(),
-                line: hline,
-                column: col,
-            })?;
+        idx[k] = names.iter().position(|n| *n == col).ok_or(Error::MissingColumn { path: path.into(), line: hline, column: col })?;
     }
     let mut out = Vec::new();
     for (ln, l) in lines {
         let f: Vec<&str> = l.split(',').collect();
         if f.len() != names.len() {
-            return Err(Error::FieldCount {
-                path: path.into(),
-                line: ln,
-                expected: names.len(),
-                got: f.len(),
-            });
+            return Err(Error::FieldCount { path: path.into(), line: ln, expected: names.len(), got: f.len() });
         }
         let mut v = [0.0; 3];
         for k in 0..3 {
             let s = f[idx[k]].trim();
-            v[k] = s
-                .parse::<f64>()
-                .ok()
-                .filter(|x| x.is_finite())
-                .ok_or_else(|| Error::BadValue {
-                    path: path.into(),
-                    line: ln,
-                    column: idx[k] + 1,
-                    name: names[idx[k]].to_string(),
-                    value: s.to_string(),
-                })?;
+            v[k] = s.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| Error::BadValue {
+                path: path.into(),
+                line: ln,
+                column: idx[k] + 1,
+                name: names[idx[k]].to_string(),
+                value: s.to_string(),
+            })?;
         }
         out.push(v);
     }
@@ -393,8 +299,5 @@ pub fn read_samples(path: impl AsRef<Path>) -> Result<Vec<[f64; 3]>, Error> {
 pub fn fit_file(path: impl AsRef<Path>) -> Result<MagCal, Error> {
     let path = path.as_ref();
     let s = read_samples(path)?;
-    fit(&s).map_err(|source| Error::Fit {
-        path: path.into(),
-        source,
-    })
+    fit(&s).map_err(|source| Error::Fit { path: path.into(), source })
 }

@@ -10,11 +10,7 @@ fn figure8(n: usize) -> Vec<[f64; 3]> {
             let t = i as f64 / n as f64 * 2.0 * std::f64::consts::PI * 7.0;
             let lat = 1.4 * (2.0 * t).sin() * (0.13 * t).cos();
             let lon = t + 0.8 * (0.37 * t).sin();
-            [
-                50.0 * lat.cos() * lon.cos(),
-                50.0 * lat.cos() * lon.sin(),
-                50.0 * lat.sin(),
-            ]
+            [50.0 * lat.cos() * lon.cos(), 50.0 * lat.cos() * lon.sin(), 50.0 * lat.sin()]
         })
         .collect()
 }
@@ -50,11 +46,7 @@ fn noise_free_distortion_is_removed() {
     let raw_spread = spread(&MagCal::identity(), &raw).0;
     let cal = fit(&raw).unwrap();
     let (s, mean) = spread(&cal, &raw);
-    println!(
-        "raw spread {:.1} %, corrected {:.6} %, field {mean:.3}",
-        raw_spread * 100.0,
-        s * 100.0
-    );
+    println!("raw spread {:.1} %, corrected {:.6} %, field {mean:.3}", raw_spread * 100.0, s * 100.0);
     assert!(raw_spread > 0.3, "the test data should be badly distorted");
     assert!(s <= 1e-6, "spread after calibration {s}");
     for (a, b) in cal.offset.iter().zip([12.0, -30.0, 7.0]) {
@@ -72,11 +64,7 @@ fn realistic_noise_spread_within_one_percent() {
         .iter()
         .map(|m| {
             let d = distort(m);
-            [
-                d[0] + 0.3 * r.normal(),
-                d[1] + 0.3 * r.normal(),
-                d[2] + 0.3 * r.normal(),
-            ]
+            [d[0] + 0.3 * r.normal(), d[1] + 0.3 * r.normal(), d[2] + 0.3 * r.normal()]
         })
         .collect();
     let cal = fit(&raw).unwrap();
@@ -97,10 +85,7 @@ fn realistic_noise_spread_within_one_percent() {
 #[test]
 fn degenerate_motion_is_refused() {
     // Rotation about one axis only: the samples lie on a circle.
-    let flat: Vec<[f64; 3]> = (0..200)
-        .map(|i| (i as f64 * 0.05).sin_cos())
-        .map(|(s, c)| [30.0 * c + 5.0, 30.0 * s, 20.0])
-        .collect();
+    let flat: Vec<[f64; 3]> = (0..200).map(|i| (i as f64 * 0.05).sin_cos()).map(|(s, c)| [30.0 * c + 5.0, 30.0 * s, 20.0]).collect();
     match fit(&flat) {
         Err(FitError::NotAnEllipsoid(_)) => {}
         other => panic!("{other:?}"),
@@ -113,20 +98,11 @@ fn header_has_both_sensors_and_parses_as_c_numbers() {
     let raw: Vec<[f64; 3]> = figure8(600).iter().map(distort).collect();
     let cal = fit(&raw).unwrap();
     let h = cal.to_c_header();
-    for k in [
-        "MAG_CAL_0_OFFSET",
-        "MAG_CAL_0_SOFT",
-        "MAG_CAL_1_OFFSET",
-        "MAG_CAL_1_SOFT",
-        "#endif",
-    ] {
+    for k in ["MAG_CAL_0_OFFSET", "MAG_CAL_0_SOFT", "MAG_CAL_1_OFFSET", "MAG_CAL_1_SOFT", "#endif"] {
         assert!(h.contains(k), "{h}");
     }
     let two = c_header([&cal, &MagCal::identity()]);
-    assert!(
-        two.contains("#define MAG_CAL_1_OFFSET { 0.000000000e0f, 0.000000000e0f, 0.000000000e0f }"),
-        "{two}"
-    );
+    assert!(two.contains("#define MAG_CAL_1_OFFSET { 0.000000000e0f, 0.000000000e0f, 0.000000000e0f }"), "{two}");
 }
 
 #[test]
@@ -147,75 +123,18 @@ fn files_and_their_errors() {
         fit_file(&p).unwrap_err()
     };
     let e = bad("mag_x,mag_y\n1,2\n");
-    assert!(
-        matches!(
-            e,
-            Error::MissingColumn {
-                line: 1,
-                column: "mag_z",
-                ..
-            }
-        ),
-        "{e}"
-    );
+    assert!(matches!(e, Error::MissingColumn { line: 1, column: "mag_z", .. }), "{e}");
     let e = bad("mag_x,mag_y,mag_z\n1,2,3\n4,five,6\n");
-    assert!(
-        matches!(
-            e,
-            Error::BadValue {
-                line: 3,
-                column: 2,
-                ..
-            }
-        ),
-        "{e}"
-    );
-    assert!(
-        e.to_string()
-            .contains("raw.csv:3: column 2 (mag_y): `five`"),
-        "{e}"
-    );
+    assert!(matches!(e, Error::BadValue { line: 3, column: 2, .. }), "{e}");
+    assert!(e.to_string().contains("raw.csv:3: column 2 (mag_y): `five`"), "{e}");
     let e = bad("mag_x,mag_y,mag_z\n1,2,3\n4,5\n");
-    assert!(
-        matches!(
-            e,
-            Error::FieldCount {
-                line: 3,
-                expected: 3,
-                got: 2,
-                ..
-            }
-        ),
-        "{e}"
-    );
+    assert!(matches!(e, Error::FieldCount { line: 3, expected: 3, got: 2, .. }), "{e}");
     let e = bad("mag_x,mag_y,mag_z\n1,2,nan\n");
-    assert!(
-        matches!(
-            e,
-            Error::BadValue {
-                line: 2,
-                column: 3,
-                ..
-            }
-        ),
-        "{e}"
-    );
+    assert!(matches!(e, Error::BadValue { line: 2, column: 3, .. }), "{e}");
     let e = bad("");
     assert!(matches!(e, Error::Empty { .. }), "{e}");
     let e = bad("mag_x,mag_y,mag_z\n1,2,3\n");
-    assert!(
-        matches!(
-            e,
-            Error::Fit {
-                source: FitError::TooFewSamples(1),
-                ..
-            }
-        ),
-        "{e}"
-    );
+    assert!(matches!(e, Error::Fit { source: FitError::TooFewSamples(1), .. }), "{e}");
     let e = fit_file(dir.path().join("missing.csv")).unwrap_err();
-    assert!(
-        matches!(e, Error::Io { .. }) && e.to_string().contains("missing.csv"),
-        "{e}"
-    );
+    assert!(matches!(e, Error::Io { .. }) && e.to_string().contains("missing.csv"), "{e}");
 }

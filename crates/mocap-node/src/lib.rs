@@ -43,14 +43,11 @@ impl ZenohArgs {
     /// Builds the Zenoh configuration: the file (if any), then the flags.
     pub fn to_config(&self) -> anyhow::Result<zenoh::Config> {
         let mut config = match &self.config {
-            Some(path) => zenoh::Config::from_file(path)
-                .map_err(|e| anyhow::anyhow!("{}: invalid Zenoh config: {e}", path.display()))?,
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| anyhow::anyhow!("{}: invalid Zenoh config: {e}", path.display()))?,
             None => zenoh::Config::default(),
         };
         let set = |config: &mut zenoh::Config, key: &str, value: serde_json::Value| {
-            config
-                .insert_json5(key, &value.to_string())
-                .map_err(|e| anyhow::anyhow!("Zenoh option {key} = {value}: {e}"))
+            config.insert_json5(key, &value.to_string()).map_err(|e| anyhow::anyhow!("Zenoh option {key} = {value}: {e}"))
         };
         if let Some(mode) = self.mode {
             let m = match mode {

@@ -259,18 +259,33 @@ mod tests {
         let (a, loc) = peer(None).await;
         let (b, _) = peer(Some(&loc)).await;
         let key = "mocap/claimtest/bridge/control";
-        let qa = a.declare_queryable(key).callback(|q| { let _ = zenoh::Wait::wait(q.reply(q.key_expr().clone(), "a")); }).await.unwrap();
+        let qa = a
+            .declare_queryable(key)
+            .callback(|q| {
+                let _ = zenoh::Wait::wait(q.reply(q.key_expr().clone(), "a"));
+            })
+            .await
+            .unwrap();
         tokio::time::sleep(Duration::from_millis(300)).await;
         let one = get_all(&b, key, Some("reset all"), Duration::from_secs(2)).await.unwrap();
         assert_eq!(one.len(), 1);
         one_reply(key, &one).expect("one node, one reply");
-        let qb = b.declare_queryable(key).callback(|q| { let _ = zenoh::Wait::wait(q.reply(q.key_expr().clone(), "b")); }).await.unwrap();
+        let qb = b
+            .declare_queryable(key)
+            .callback(|q| {
+                let _ = zenoh::Wait::wait(q.reply(q.key_expr().clone(), "b"));
+            })
+            .await
+            .unwrap();
         tokio::time::sleep(Duration::from_millis(300)).await;
         let two = get_all(&b, key, Some("reset all"), Duration::from_secs(2)).await.unwrap();
         assert_eq!(two.len(), 2, "both queryables must be reached");
         let e = format!("{:#}", one_reply(key, &two).unwrap_err());
         assert!(one_responder(key, &two).is_err(), "two sessions are two responders");
-        assert!(e.contains("two nodes answer mocap/claimtest/bridge/control") && e.contains("refusing to treat either reply as the answer"), "{e}");
+        assert!(
+            e.contains("two nodes answer mocap/claimtest/bridge/control") && e.contains("refusing to treat either reply as the answer"),
+            "{e}"
+        );
         drop((qa, qb));
         a.close().await.unwrap();
         b.close().await.unwrap();

@@ -204,7 +204,11 @@ mod tests {
         let mut c = Calibration::default();
         c.sensors.insert(
             "N3_1".into(),
-            SensorCalibration { mag_hard_iron_ut: Some([1.5, -2.0, 3.25]), mag_soft_iron: Some([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 1.0]]), ..Default::default() },
+            SensorCalibration {
+                mag_hard_iron_ut: Some([1.5, -2.0, 3.25]),
+                mag_soft_iron: Some([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 1.0]]),
+                ..Default::default()
+            },
         );
         let text = c.to_json();
         assert!(!text.contains("gyro_bias_dps"), "absent fields are left out: {text}");

@@ -158,7 +158,9 @@ fn at<'a>(v: &'a Value, path: &str) -> Option<&'a Value> {
 
 fn leaves(v: &Value, prefix: &str, out: &mut Vec<String>) {
     match v {
-        Value::Object(m) => m.iter().for_each(|(k, x)| leaves(x, &if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, out)),
+        Value::Object(m) => {
+            m.iter().for_each(|(k, x)| leaves(x, &if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, out))
+        }
         Value::Array(a) => a.iter().enumerate().for_each(|(i, x)| leaves(x, &format!("{prefix}[{i}]"), out)),
         _ => out.push(prefix.to_string()),
     }
@@ -403,7 +405,11 @@ pub(crate) fn refusals(text: &str) -> Vec<(usize, String, String, Vec<u8>)> {
         .map(|(i, l)| {
             let t: Vec<&str> = l.split("  #").next().unwrap_or("").split_whitespace().collect();
             assert_eq!(t.len(), 3, "refusals.txt:{}: <Type> <reason> <hex|->", i + 1);
-            let b = if t[2] == "-" { vec![] } else { (0..t[2].len()).step_by(2).map(|k| u8::from_str_radix(&t[2][k..k + 2], 16).unwrap()).collect() };
+            let b = if t[2] == "-" {
+                vec![]
+            } else {
+                (0..t[2].len()).step_by(2).map(|k| u8::from_str_radix(&t[2][k..k + 2], 16).unwrap()).collect()
+            };
             (i + 1, t[0].to_string(), t[1].to_string(), b)
         })
         .collect()
@@ -453,17 +459,38 @@ mod tests {
             e
         };
         bad("nodes[0].SouEuler.yaw      f64      359.99", "nodes[0].SouEuler.yaw      f64      359.98");
-        bad("ac 02                       seq                        varint   300", "ac 02                       seq                        varint   301");
+        bad(
+            "ac 02                       seq                        varint   300",
+            "ac 02                       seq                        varint   301",
+        );
         bad("ac 02 ", "ad 02 ");
-        bad("0a                          device.flags               u8       0x0a", "0b                          device.flags               u8       0x0b");
-        bad("07                          epoch                      varint   7\n03", "07                          epoch                      varint   7\n04");
+        bad(
+            "0a                          device.flags               u8       0x0a",
+            "0b                          device.flags               u8       0x0b",
+        );
+        bad(
+            "07                          epoch                      varint   7\n03",
+            "07                          epoch                      varint   7\n04",
+        );
         bad("00                          device                     option   None\n", "");
         bad("```golden joint_sample JointSample", "```text");
-        bad("d4 fe                       sensors[0].mag[2]          i16le    -300", "d4 fe                       sensors[0].mag[2]          i16le    -301");
-        bad("a6 73                       crc                        crc16    0x73a6", "a6 74                       crc                        crc16    0x74a6");
+        bad(
+            "d4 fe                       sensors[0].mag[2]          i16le    -300",
+            "d4 fe                       sensors[0].mag[2]          i16le    -301",
+        );
+        bad(
+            "a6 73                       crc                        crc16    0x73a6",
+            "a6 74                       crc                        crc16    0x74a6",
+        );
         bad("01 01 03 a6 73 00", "01 01 03 a6 74 00");
-        bad("c8 02                       sensors[0].gyr[0]          zigzag   164", "c8 02                       sensors[0].gyr[0]          zigzag   -164");
-        let e = bad("02 4e 33                    sou                        string   \"N3\"", "02 4e 33                    sou                        string   \"N4\"");
+        bad(
+            "c8 02                       sensors[0].gyr[0]          zigzag   164",
+            "c8 02                       sensors[0].gyr[0]          zigzag   -164",
+        );
+        let e = bad(
+            "02 4e 33                    sou                        string   \"N3\"",
+            "02 4e 33                    sou                        string   \"N4\"",
+        );
         assert!(e.iter().any(|m| m.contains("sou")), "{e:?}");
     }
 }

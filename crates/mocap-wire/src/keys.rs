@@ -26,11 +26,7 @@ pub fn check_sou(s: &str) -> Result<(), String> {
 
 /// Turns a host name into a valid rig name (`pi-4.local` → `pi-4_local`).
 pub fn sanitize_chunk(s: &str) -> String {
-    let t: String = s
-        .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '-' { c } else { '_' })
-        .take(64)
-        .collect();
+    let t: String = s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '-' { c } else { '_' }).take(64).collect();
     if t.is_empty() {
         "rig".into()
     } else {

@@ -220,11 +220,7 @@ fn parse_v1(text: &str) -> Result<ParsedLine, RejectReason> {
         *slot = parse_decimal(f)?;
     }
     let euler = |y: f64, p: f64, r: f64| -> Result<Orientation, RejectReason> {
-        Ok(Orientation::SouEuler {
-            yaw: in_range(y, 0.0, 360.0)?,
-            pitch: in_range(p, -90.0, 90.0)?,
-            roll: in_range(r, -180.0, 180.0)?,
-        })
+        Ok(Orientation::SouEuler { yaw: in_range(y, 0.0, 360.0)?, pitch: in_range(p, -90.0, 90.0)?, roll: in_range(r, -180.0, 180.0)? })
     };
     let nodes = [Some(euler(v[0], v[1], v[2])?), Some(euler(v[3], v[4], v[5])?)];
     Ok(ParsedLine { format: LineFormat::V1, sou: fields[0].to_string(), device: None, nodes, text: text.to_string() })
@@ -297,10 +293,7 @@ pub fn crc16_ccitt_false(data: &[u8]) -> u16 {
 
 /// Formats a v1 line (no line ending) the way the Arduino sketch prints it: two decimals.
 pub fn format_v1(sou: &str, n0: [f64; 3], n1: [f64; 3]) -> String {
-    format!(
-        "{sou},{:.2},{:.2},{:.2},{:.2},{:.2},{:.2}",
-        n0[0], n0[1], n0[2], n1[0], n1[1], n1[2]
-    )
+    format!("{sou},{:.2},{:.2},{:.2},{:.2},{:.2},{:.2}", n0[0], n0[1], n0[2], n1[0], n1[1], n1[2])
 }
 
 /// Formats a v2 line (no line ending); quaternions with five decimals, `None` for a missing sensor.

@@ -99,8 +99,7 @@ pub fn decode<T: Payload>(bytes: &[u8]) -> Result<T, DecodeError> {
         Some(&v) if v != WIRE_VERSION => return Err(DecodeError::Version { found: v }),
         _ => {}
     }
-    let (value, rest): (T, &[u8]) =
-        postcard::take_from_bytes(bytes).map_err(|e| DecodeError::Malformed(e.to_string()))?;
+    let (value, rest): (T, &[u8]) = postcard::take_from_bytes(bytes).map_err(|e| DecodeError::Malformed(e.to_string()))?;
     if !rest.is_empty() {
         return Err(DecodeError::Trailing(rest.len()));
     }
@@ -166,8 +165,11 @@ impl Payload for RawSample {
         for (k, s) in self.sensors.iter().enumerate() {
             let present = fl & flags::present(k) != 0;
             if present != s.is_some() {
-                return Err(format!("sensors[{k}]: present bit {} but the sensor is {}", present as u8,
-                    if s.is_some() { "there" } else { "None" }));
+                return Err(format!(
+                    "sensors[{k}]: present bit {} but the sensor is {}",
+                    present as u8,
+                    if s.is_some() { "there" } else { "None" }
+                ));
             }
             if !present && fl & (flags::mag_fresh(k) | flags::mag_overflow(k)) != 0 {
                 return Err(format!("sensors[{k}]: absent, yet its magnetometer bits are set in device.flags {fl:#04x}"));

@@ -43,11 +43,11 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use mocap_fusion::{ArduinoAngles, Madgwick, MagInput, Mode, Quat, SamplePeriods, Vqf};
+use mocap_tests::{collect, eventually, liveliness_events, loopback_session, query_json};
 use mocap_wire::frame::{self, V3Frame};
 use mocap_wire::line::parse_line;
 use mocap_wire::{keys, Orientation, RawSample, SouSample};
 use sou_firmware_tests::{have, make};
-use mocap_tests::{collect, eventually, liveliness_events, loopback_session, query_json};
 use zenoh::sample::SampleKind;
 
 const POSE0: [f64; 3] = [20.0, -10.0, 30.0]; // roll, pitch, ZYX yaw (deg)
@@ -79,10 +79,7 @@ impl Proc {
     }
     /// SIGINT, then wait up to `within`; true if it exited successfully.
     fn interrupt(mut self, within: Duration) -> bool {
-        let _ = Command::new("kill")
-            .arg("-INT")
-            .arg(self.child.id().to_string())
-            .status();
+        let _ = Command::new("kill").arg("-INT").arg(self.child.id().to_string()).status();
         let deadline = Instant::now() + within;
         while Instant::now() < deadline {
             if let Ok(Some(st)) = self.child.try_wait() {
@@ -109,9 +106,7 @@ fn tools_present() -> bool {
     let simavr = Path::new("/usr/include/simavr/sim_avr.h").exists() && Path::new("/usr/include/libelf.h").exists();
     let ok = have("avr-gcc") && have("cc") && have("make") && simavr;
     if !ok {
-        eprintln!(
-            "SKIP: firmware-in-the-loop needs avr-gcc, cc, make, libsimavr-dev and libelf-dev"
-        );
+        eprintln!("SKIP: firmware-in-the-loop needs avr-gcc, cc, make, libsimavr-dev and libelf-dev");
     }
     ok
 }
@@ -127,16 +122,9 @@ fn build(line: &str) -> (PathBuf, PathBuf) {
 fn build_with(line: &str, mag_cal: Option<&Path>) -> (PathBuf, PathBuf) {
     let _g = BUILD_LOCK.lock().unwrap();
     let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
-    let b = tmp.join(format!(
-        "fitl-{line}{}",
-        if mag_cal.is_some() { "-magcal" } else { "" }
-    ));
+    let b = tmp.join(format!("fitl-{line}{}", if mag_cal.is_some() { "-magcal" } else { "" }));
     let harness = tmp.join("sou_fitl");
-    let mut args = vec![
-        "SIM=1".to_string(),
-        format!("LINE={line}"),
-        format!("BUILD={}", b.display()),
-    ];
+    let mut args = vec!["SIM=1".to_string(), format!("LINE={line}"), format!("BUILD={}", b.display())];
     if let Some(m) = mag_cal {
         args.push(format!("MAG_CAL={}", m.display()));
     }
@@ -147,21 +135,10 @@ fn build_with(line: &str, mag_cal: Option<&Path>) -> (PathBuf, PathBuf) {
 
 /// Runs the harness with `args` until it exits (give it `--duration`), reading the pty directly;
 /// `after_cal` is written to the unit once it prints `# calibration done`. Returns every line.
-fn run_direct(
-    harness: &Path,
-    elf: &Path,
-    args: &[&str],
-    after_cal: &[u8],
-    dir: &Path,
-    name: &str,
-) -> (Vec<String>, Vec<String>) {
+fn run_direct(harness: &Path, elf: &Path, args: &[&str], after_cal: &[u8], dir: &Path, name: &str) -> (Vec<String>, Vec<String>) {
     let link = dir.join(name);
     let mut sim = Sim::start(harness, elf, &link, args, dir);
-    let port = std::fs::OpenOptions::new()
-        .read(true)
-        .write(true)
-        .open(&link)
-        .expect("open the pty");
+    let port = std::fs::OpenOptions::new().read(true).write(true).open(&link).expect("open the pty");
     let mut w = port.try_clone().unwrap();
     let mut lines = Vec::new();
     let mut sent = false;
@@ -176,10 +153,7 @@ fn run_direct(
             }
             _ => break,
         }
-        let l = String::from_utf8(l)
-            .unwrap()
-            .trim_end_matches('\r')
-            .to_string();
+        let l = String::from_utf8(l).unwrap().trim_end_matches('\r').to_string();
         if !sent && l == "# calibration done" {
             w.write_all(after_cal).unwrap();
             sent = true;
@@ -199,15 +173,11 @@ fn sou_bridge() -> PathBuf {
         let release = profile_dir.file_name().is_some_and(|n| n == "release");
         eprintln!("building sou-bridge into {}", target.display());
         let mut c = Command::new(env!("CARGO"));
-        c.args(["build", "-p", "sou-bridge"])
-            .env("CARGO_TARGET_DIR", target);
+        c.args(["build", "-p", "sou-bridge"]).env("CARGO_TARGET_DIR", target);
         if release {
             c.arg("--release");
         }
-        assert!(
-            c.status().unwrap().success(),
-            "cargo build -p sou-bridge failed"
-        );
+        assert!(c.status().unwrap().success(), "cargo build -p sou-bridge failed");
     }
     assert!(bin.exists(), "{} missing", bin.display());
     bin
@@ -219,32 +189,15 @@ struct Sim {
 }
 impl Sim {
     fn start(harness: &Path, elf: &Path, link: &Path, extra: &[&str], dir: &Path) -> Sim {
-        let stderr = dir.join(format!(
-            "fitl-{}.stderr",
-            link.file_name().unwrap().to_string_lossy()
-        ));
+        let stderr = dir.join(format!("fitl-{}.stderr", link.file_name().unwrap().to_string_lossy()));
         let child = Command::new(harness)
             .arg("--elf")
             .arg(elf)
             .arg("--link")
             .arg(link)
-            .args([
-                "--quiet",
-                "--hold",
-                &HOLD.to_string(),
-                "--turn",
-                &TURN.to_string(),
-                "--rate",
-                &RATE.to_string(),
-            ])
-            .args([
-                "--pose0",
-                &format!("{},{},{}", POSE0[0], POSE0[1], POSE0[2]),
-            ])
-            .args([
-                "--pose1",
-                &format!("{},{},{}", POSE1[0], POSE1[1], POSE1[2]),
-            ])
+            .args(["--quiet", "--hold", &HOLD.to_string(), "--turn", &TURN.to_string(), "--rate", &RATE.to_string()])
+            .args(["--pose0", &format!("{},{},{}", POSE0[0], POSE0[1], POSE0[2])])
+            .args(["--pose1", &format!("{},{},{}", POSE1[0], POSE1[1], POSE1[2])])
             .args(extra)
             .stdout(Stdio::null())
             .stderr(std::fs::File::create(&stderr).unwrap())
@@ -252,22 +205,13 @@ impl Sim {
             .expect("starting sou_fitl");
         let deadline = Instant::now() + Duration::from_secs(10);
         while !link.exists() {
-            assert!(
-                Instant::now() < deadline,
-                "sou_fitl did not create {}",
-                link.display()
-            );
+            assert!(Instant::now() < deadline, "sou_fitl did not create {}", link.display());
             std::thread::sleep(Duration::from_millis(20));
         }
         Sim { child, stderr }
     }
     fn stats(&self) -> Vec<String> {
-        std::fs::read_to_string(&self.stderr)
-            .unwrap_or_default()
-            .lines()
-            .filter(|l| l.starts_with("fitl t="))
-            .map(str::to_string)
-            .collect()
+        std::fs::read_to_string(&self.stderr).unwrap_or_default().lines().filter(|l| l.starts_with("fitl t=")).map(str::to_string).collect()
     }
 }
 impl Drop for Sim {
@@ -293,8 +237,7 @@ fn rad(d: f64) -> f64 {
 fn truth(k: usize, t: f64) -> Quat<f64> {
     let p = if k == 0 { POSE0 } else { POSE1 };
     let psi = RATE * (t - HOLD).clamp(0.0, TURN);
-    Quat::from_axis_angle([0.0, 0.0, 1.0], rad(psi))
-        * Quat::from_euler_zyx(rad(p[0]), rad(p[1]), rad(p[2]))
+    Quat::from_axis_angle([0.0, 0.0, 1.0], rad(psi)) * Quat::from_euler_zyx(rad(p[0]), rad(p[1]), rad(p[2]))
 }
 
 fn wrap180(d: f64) -> f64 {
@@ -302,31 +245,16 @@ fn wrap180(d: f64) -> f64 {
 }
 
 fn unix_us() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_micros() as u64
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_micros() as u64
 }
 
 /// [`run_direct`] for the raw build: the pty's bytes as they came; `cmd` is written once the
 /// stream contains `trigger`. Returns the bytes and the harness's stats lines.
-fn run_raw(
-    harness: &Path,
-    elf: &Path,
-    args: &[&str],
-    trigger: &[u8],
-    cmd: &[u8],
-    dir: &Path,
-    name: &str,
-) -> (Vec<u8>, Vec<String>) {
+fn run_raw(harness: &Path, elf: &Path, args: &[&str], trigger: &[u8], cmd: &[u8], dir: &Path, name: &str) -> (Vec<u8>, Vec<String>) {
     use std::io::Read;
     let link = dir.join(name);
     let mut sim = Sim::start(harness, elf, &link, args, dir);
-    let mut port = std::fs::OpenOptions::new()
-        .read(true)
-        .write(true)
-        .open(&link)
-        .expect("open the pty");
+    let mut port = std::fs::OpenOptions::new().read(true).write(true).open(&link).expect("open the pty");
     let mut w = port.try_clone().unwrap();
     let mut bytes = Vec::new();
     let mut buf = vec![0u8; 1 << 16];
@@ -374,16 +302,9 @@ fn split_v3(bytes: &[u8]) -> (Vec<String>, Vec<V3Frame>) {
 /// Counts as physical values, per the frame's ranges: (acc in g, gyro in rad/s, mag in µT).
 fn physical(f: &V3Frame, k: usize) -> Option<([f64; 3], [f64; 3], [f64; 3])> {
     let s = f.sensors[k]?;
-    let (ga, dg) = (
-        frame::ranges::accel_g_per_count(f.ranges),
-        frame::ranges::gyro_dps_per_count(f.ranges),
-    );
+    let (ga, dg) = (frame::ranges::accel_g_per_count(f.ranges), frame::ranges::gyro_dps_per_count(f.ranges));
     let m = frame::ranges::MAG_UT_PER_COUNT;
-    Some((
-        s.acc.map(|v| v as f64 * ga),
-        s.gyr.map(|v| (v as f64 * dg).to_radians()),
-        s.mag.map(|v| v as f64 * m),
-    ))
+    Some((s.acc.map(|v| v as f64 * ga), s.gyr.map(|v| (v as f64 * dg).to_radians()), s.mag.map(|v| v as f64 * m)))
 }
 
 fn norm(v: [f64; 3]) -> f64 {
@@ -401,10 +322,7 @@ const MAG_EARTH: [f64; 3] = [25.0, 0.0, -43.30127];
 /// Least-squares slope of y over x.
 fn slope(pts: &[(f64, f64)]) -> f64 {
     let n = pts.len() as f64;
-    let (mx, my) = (
-        pts.iter().map(|p| p.0).sum::<f64>() / n,
-        pts.iter().map(|p| p.1).sum::<f64>() / n,
-    );
+    let (mx, my) = (pts.iter().map(|p| p.0).sum::<f64>() / n, pts.iter().map(|p| p.1).sum::<f64>() / n);
     let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
     let sxx: f64 = pts.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
     sxy / sxx
@@ -455,14 +373,8 @@ async fn through_the_bridge(line: &str) {
         async move { (last >= t_end).then_some(()) }
     })
     .await;
-    assert!(
-        ok.is_some(),
-        "simulation too slow; stats: {:?}",
-        sim.stats()
-    );
-    let status = query_json(&session, &keys::bridge_status(rig), None)
-        .await
-        .expect("bridge status");
+    assert!(ok.is_some(), "simulation too slow; stats: {:?}", sim.stats());
+    let status = query_json(&session, &keys::bridge_status(rig), None).await.expect("bridge status");
     let stats = sim.stats();
     let last = stats.last().unwrap().clone();
 
@@ -472,48 +384,22 @@ async fn through_the_bridge(line: &str) {
     let _ = sim.child.wait();
     let gone = eventually(Duration::from_secs(10), || {
         let a = alive.clone();
-        async move {
-            a.lock()
-                .unwrap()
-                .iter()
-                .any(|(s, k, t)| s == "N0" && *k == SampleKind::Delete && *t >= killed)
-                .then_some(())
-        }
+        async move { a.lock().unwrap().iter().any(|(s, k, t)| s == "N0" && *k == SampleKind::Delete && *t >= killed).then_some(()) }
     })
     .await;
     let unplug_s = killed.elapsed().as_secs_f64();
-    let after = query_json(&session, &keys::bridge_status(rig), None)
-        .await
-        .expect("bridge status after the kill");
+    let after = query_json(&session, &keys::bridge_status(rig), None).await.expect("bridge status after the kill");
     let bridge_err = bridge.stderr_text();
     let ok = bridge.interrupt(Duration::from_secs(10));
     assert!(ok, "the bridge did not exit cleanly; stderr:\n{bridge_err}");
 
     let samples = got.lock().unwrap().clone();
-    assert!(
-        samples.len() > 300,
-        "only {} samples; status {status}",
-        samples.len()
-    );
+    assert!(samples.len() > 300, "only {} samples; status {status}", samples.len());
     let port = &status["ports"][0];
-    assert_eq!(
-        port["rejected_total"].as_u64(),
-        Some(0),
-        "the bridge rejected lines: {port}"
-    );
-    assert!(
-        port["diagnostics"].as_u64().unwrap() >= 5,
-        "diagnostic lines not seen: {port}"
-    );
-    assert!(
-        gone.is_some(),
-        "no liveliness Delete after killing the simulator: {:?}",
-        alive.lock().unwrap()
-    );
-    let st = after["ports"][0]["state"]
-        .as_str()
-        .unwrap_or("")
-        .to_string();
+    assert_eq!(port["rejected_total"].as_u64(), Some(0), "the bridge rejected lines: {port}");
+    assert!(port["diagnostics"].as_u64().unwrap() >= 5, "diagnostic lines not seen: {port}");
+    assert!(gone.is_some(), "no liveliness Delete after killing the simulator: {:?}", alive.lock().unwrap());
+    let st = after["ports"][0]["state"].as_str().unwrap_or("").to_string();
     assert_ne!(st, "open", "port still open after the kill: {after}");
 
     // Per sample: simulated time and both orientations. v2: the device's micros(); v1 has no
@@ -531,9 +417,7 @@ async fn through_the_bridge(line: &str) {
         };
         let q = |k: usize| match s.nodes[k] {
             Some(Orientation::Quat { w, x, y, z }) => Quat::new(w, x, y, z),
-            Some(Orientation::SouEuler { yaw, pitch, roll }) => {
-                Quat::from_euler_zyx(rad(roll), rad(pitch), rad(yaw - 180.0))
-            }
+            Some(Orientation::SouEuler { yaw, pitch, roll }) => Quat::from_euler_zyx(rad(roll), rad(pitch), rad(yaw - 180.0)),
             None => panic!("node {k} missing: {s:?}"),
         };
         obs.push((t, [q(0), q(1)]));
@@ -545,22 +429,12 @@ async fn through_the_bridge(line: &str) {
     for (t, q) in &obs {
         for k in 0..2 {
             let want = truth(k, *t);
-            let (a, b) = (
-                ArduinoAngles::from_quat(q[k]),
-                ArduinoAngles::from_quat(want),
-            );
-            let euler_err = [
-                wrap180(a.yaw - b.yaw),
-                a.pitch - b.pitch,
-                wrap180(a.roll - b.roll),
-            ];
+            let (a, b) = (ArduinoAngles::from_quat(q[k]), ArduinoAngles::from_quat(want));
+            let euler_err = [wrap180(a.yaw - b.yaw), a.pitch - b.pitch, wrap180(a.roll - b.roll)];
             if *t > HOLD - 2.5 && *t < HOLD - 0.3 {
                 err_hold[k] = err_hold[k].max(q[k].angle_to(want).to_degrees());
                 for e in euler_err {
-                    assert!(
-                        e.abs() <= 1.5,
-                        "{line} sensor {k} t={t:.3}: angles {a:?} vs the pose {b:?}"
-                    );
+                    assert!(e.abs() <= 1.5, "{line} sensor {k} t={t:.3}: angles {a:?} vs the pose {b:?}");
                 }
             }
             if *t > HOLD + 0.5 && *t < HOLD + TURN - 0.3 {
@@ -571,14 +445,8 @@ async fn through_the_bridge(line: &str) {
         }
     }
     // The end: the last 30 samples (simulated time ≥ hold + turn + 2 s), against the final pose.
-    let err_end: Vec<f64> = (0..2)
-        .map(|k| {
-            obs[obs.len() - 30..]
-                .iter()
-                .map(|(_, q)| q[k].angle_to(truth(k, 1e9)).to_degrees())
-                .fold(0.0, f64::max)
-        })
-        .collect();
+    let err_end: Vec<f64> =
+        (0..2).map(|k| obs[obs.len() - 30..].iter().map(|(_, q)| q[k].angle_to(truth(k, 1e9)).to_degrees()).fold(0.0, f64::max)).collect();
     let rates: Vec<f64> = (0..2).map(|k| slope(&yaw_pts[k])).collect();
     let (t0, t1) = (obs.first().unwrap().0, obs.last().unwrap().0);
     let rate = obs.len() as f64 / (t1 - t0);
@@ -604,46 +472,21 @@ async fn through_the_bridge(line: &str) {
         stat(&last, "fmt_cyc"),
         stats.iter().rev().nth(1).map(|l| stat(l, "hw_lines_1s")).unwrap_or(0.0)
     );
-    assert!(
-        err_hold.iter().all(|e| *e <= 1.5),
-        "{line}: pose not reached: {err_hold:?}"
-    );
-    assert!(
-        err_end.iter().all(|e| *e <= 1.5),
-        "{line}: final pose: {err_end:?}"
-    );
+    assert!(err_hold.iter().all(|e| *e <= 1.5), "{line}: pose not reached: {err_hold:?}");
+    assert!(err_end.iter().all(|e| *e <= 1.5), "{line}: final pose: {err_end:?}");
     if line == "v2" {
         // Exact device time stamps: yaw within 2° of the script all along the turn, rate within 2 %.
-        assert!(
-            yaw_err_turn.iter().all(|e| *e <= 2.0),
-            "yaw does not follow the turn: {yaw_err_turn:?}"
-        );
-        assert!(
-            rates.iter().all(|r| (r - RATE).abs() <= 0.02 * RATE),
-            "yaw rate {rates:?}"
-        );
-        assert!(
-            seqs.windows(2).all(|w| w[1] > w[0]),
-            "device seq not increasing"
-        );
+        assert!(yaw_err_turn.iter().all(|e| *e <= 2.0), "yaw does not follow the turn: {yaw_err_turn:?}");
+        assert!(rates.iter().all(|r| (r - RATE).abs() <= 0.02 * RATE), "yaw rate {rates:?}");
+        assert!(seqs.windows(2).all(|w| w[1] > w[0]), "device seq not increasing");
         let gaps: u64 = seqs.windows(2).map(|w| (w[1] - w[0] - 1) as u64).sum();
-        assert!(
-            gaps <= 2,
-            "{gaps} lines lost between the firmware and the bridge"
-        );
+        assert!(gaps <= 2, "{gaps} lines lost between the firmware and the bridge");
     } else {
         // Arrival times only (pty + bridge latency, scheduling): the rate within 10 %.
-        assert!(
-            rates.iter().all(|r| (r - RATE).abs() <= 0.1 * RATE),
-            "yaw rate {rates:?}"
-        );
+        assert!(rates.iter().all(|r| (r - RATE).abs() <= 0.1 * RATE), "yaw rate {rates:?}");
     }
     assert!(rate >= 60.0, "{rate:.1} lines/s < 60");
-    assert_eq!(
-        stat(&last, "conflicts"),
-        0.0,
-        "both MPUs had their bypass on at once"
-    );
+    assert_eq!(stat(&last, "conflicts"), 0.0, "both MPUs had their bypass on at once");
     let fuse = stat(&last, "fuse_cyc");
     assert!(fuse > 10_000.0 && fuse < 80_000.0, "{fuse}");
 }
@@ -670,50 +513,17 @@ fn v1_missing_sensor_and_id_command() {
     let (lines, stats) = run_direct(
         &harness,
         &elf,
-        &[
-            "--missing",
-            "1",
-            "--speed",
-            "2",
-            "--duration",
-            "9",
-            "--pose0",
-            "0,0,45",
-            "--acc-bias0",
-            "0.025,-0.015,0.01",
-        ],
+        &["--missing", "1", "--speed", "2", "--duration", "9", "--pose0", "0,0,45", "--acc-bias0", "0.025,-0.015,0.01"],
         b"ID N7\nMAGRAW 0\n",
         dir.path(),
         "ttyV1",
     );
     let diags: Vec<&String> = lines.iter().filter(|l| l.starts_with('#')).collect();
-    println!(
-        "{} lines, diagnostics: {:#?}",
-        lines.len(),
-        diags
-            .iter()
-            .filter(|l| !l.starts_with("#M"))
-            .collect::<Vec<_>>()
-    );
-    assert!(
-        diags
-            .iter()
-            .any(|l| l.contains("0x69") && l.contains("no answer")),
-        "{diags:?}"
-    );
-    assert!(
-        diags
-            .iter()
-            .any(|l| l.contains("0x69") && l.contains("missing")),
-        "{diags:?}"
-    );
+    println!("{} lines, diagnostics: {:#?}", lines.len(), diags.iter().filter(|l| !l.starts_with("#M")).collect::<Vec<_>>());
+    assert!(diags.iter().any(|l| l.contains("0x69") && l.contains("no answer")), "{diags:?}");
+    assert!(diags.iter().any(|l| l.contains("0x69") && l.contains("missing")), "{diags:?}");
     assert!(diags.iter().any(|l| *l == "# id N7 (eeprom)"), "{diags:?}");
-    assert!(
-        diags
-            .iter()
-            .any(|l| l.contains("0x68") && l.contains("level, accel bias calibrated")),
-        "{diags:?}"
-    );
+    assert!(diags.iter().any(|l| l.contains("0x68") && l.contains("level, accel bias calibrated")), "{diags:?}");
     // MAGRAW 0: raw magnetometer samples in µT (sensor frame, ASA applied): the simulated field is
     // 50 µT, so this checks the AK8963 register scaling and sensitivity adjustment end to end.
     let raw: Vec<f64> = lines
@@ -726,44 +536,26 @@ fn v1_missing_sensor_and_id_command() {
         })
         .collect();
     let mean = raw.iter().sum::<f64>() / raw.len() as f64;
-    println!(
-        "MAGRAW 0: {} samples, mean |m| = {mean:.3} µT (simulated field 50 µT)",
-        raw.len()
-    );
-    assert!(
-        raw.len() > 100 && (mean - 50.0).abs() < 0.5,
-        "{} samples, mean {mean}",
-        raw.len()
-    );
+    println!("MAGRAW 0: {} samples, mean |m| = {mean:.3} µT (simulated field 50 µT)", raw.len());
+    assert!(raw.len() > 100 && (mean - 50.0).abs() < 0.5, "{} samples, mean {mean}", raw.len());
     assert!(diags.iter().any(|l| *l == "# magraw on"), "{diags:?}");
     let mut n = [0usize; 2];
     let mut err = 0.0f64;
     for l in lines.iter().filter(|l| !l.starts_with('#')) {
-        let p = parse_line(l.as_bytes())
-            .unwrap_or_else(|e| panic!("{l}: {e}"))
-            .unwrap();
+        let p = parse_line(l.as_bytes()).unwrap_or_else(|e| panic!("{l}: {e}")).unwrap();
         let id = if p.sou == "N0" { 0 } else { 1 };
         assert!(p.sou == "N0" || p.sou == "N7", "{l}");
         n[id] += 1;
-        assert!(
-            l.ends_with(",180.00,0.00,0.00"),
-            "the missing sensor's fields: {l}"
-        );
+        assert!(l.ends_with(",180.00,0.00,0.00"), "the missing sensor's fields: {l}");
         if let Some(Orientation::SouEuler { yaw, pitch, roll }) = p.nodes[0] {
             let want = ArduinoAngles::from_quat(Quat::from_euler_zyx(0.0, 0.0, rad(45.0)));
             // Before the turn only (the stream has no time stamps; the first 150 lines after calibration).
             if n[0] + n[1] < 150 {
-                err = err
-                    .max(wrap180(yaw - want.yaw).abs())
-                    .max((pitch - want.pitch).abs())
-                    .max(wrap180(roll - want.roll).abs());
+                err = err.max(wrap180(yaw - want.yaw).abs()).max((pitch - want.pitch).abs()).max(wrap180(roll - want.roll).abs());
             }
         }
     }
-    println!(
-        "v1: {} lines as N0, {} as N7; max angle error before the turn {err:.3}°",
-        n[0], n[1]
-    );
+    println!("v1: {} lines as N0, {} as N7; max angle error before the turn {err:.3}°", n[0], n[1]);
     assert!(n[0] >= 1 && n[1] > 100, "{n:?}");
     assert!(err <= 1.5, "{err}");
     println!("harness: {}", stats.last().unwrap());
@@ -784,20 +576,7 @@ fn magnetometer_calibration_end_to_end() {
     let (lines, _) = run_direct(
         &harness,
         &elf,
-        &[
-            "--missing",
-            "1",
-            "--speed",
-            "0",
-            "--hold",
-            "2",
-            "--tumble",
-            "40",
-            "--duration",
-            "43",
-            "--mag-dist0",
-            dist,
-        ],
+        &["--missing", "1", "--speed", "0", "--hold", "2", "--tumble", "40", "--duration", "43", "--mag-dist0", dist],
         b"MAGRAW 0\n",
         d,
         "ttyM1",
@@ -820,16 +599,9 @@ fn magnetometer_calibration_end_to_end() {
         cal.raw_rel_std * 100.0,
         cal.spread_rel_std * 100.0
     );
-    assert!(
-        cal.raw_rel_std > 0.05 && cal.spread_rel_std <= 0.01,
-        "{cal:?}"
-    );
+    assert!(cal.raw_rel_std > 0.05 && cal.spread_rel_std <= 0.01, "{cal:?}");
     let header = d.join("mag_cal.h");
-    std::fs::write(
-        &header,
-        mocap_magcal::c_header([&cal, &mocap_magcal::MagCal::identity()]),
-    )
-    .unwrap();
+    std::fs::write(&header, mocap_magcal::c_header([&cal, &mocap_magcal::MagCal::identity()])).unwrap();
     let (elf_cal, _) = build_with("v1", Some(&header));
 
     // A constant pose with the same distortion: heading error with and without the correction.
@@ -838,18 +610,7 @@ fn magnetometer_calibration_end_to_end() {
         let (lines, _) = run_direct(
             &harness,
             elf,
-            &[
-                "--missing",
-                "1",
-                "--speed",
-                "0",
-                "--turn",
-                "0",
-                "--duration",
-                "4",
-                "--mag-dist0",
-                dist,
-            ],
+            &["--missing", "1", "--speed", "0", "--turn", "0", "--duration", "4", "--mag-dist0", dist],
             b"",
             d,
             name,
@@ -857,20 +618,13 @@ fn magnetometer_calibration_end_to_end() {
         let samples: Vec<Quat<f64>> = lines
             .iter()
             .filter(|l| !l.starts_with('#'))
-            .map(
-                |l| match parse_line(l.as_bytes()).unwrap().unwrap().nodes[0] {
-                    Some(Orientation::SouEuler { yaw, pitch, roll }) => {
-                        Quat::from_euler_zyx(rad(roll), rad(pitch), rad(yaw - 180.0))
-                    }
-                    _ => unreachable!(),
-                },
-            )
+            .map(|l| match parse_line(l.as_bytes()).unwrap().unwrap().nodes[0] {
+                Some(Orientation::SouEuler { yaw, pitch, roll }) => Quat::from_euler_zyx(rad(roll), rad(pitch), rad(yaw - 180.0)),
+                _ => unreachable!(),
+            })
             .collect();
         assert!(samples.len() > 100);
-        samples[samples.len() - 100..]
-            .iter()
-            .map(|q| q.angle_to(pose).to_degrees())
-            .fold(0.0, f64::max)
+        samples[samples.len() - 100..].iter().map(|q| q.angle_to(pose).to_degrees()).fold(0.0, f64::max)
     };
     let with = err(&elf_cal, "ttyM2");
     let without = err(&elf, "ttyM3");
@@ -889,21 +643,8 @@ fn v2_sensor_fails_while_running() {
     let (elf, harness) = build("v2");
     let dir = tempfile::tempdir().unwrap();
     let fail_t = 3.0;
-    let (lines, _) = run_direct(
-        &harness,
-        &elf,
-        &[
-            "--speed",
-            "0",
-            "--duration",
-            "5",
-            "--fail",
-            &format!("1,{fail_t}"),
-        ],
-        b"",
-        dir.path(),
-        "ttyF",
-    );
+    let (lines, _) =
+        run_direct(&harness, &elf, &["--speed", "0", "--duration", "5", "--fail", &format!("1,{fail_t}")], b"", dir.path(), "ttyF");
     let mut before = 0;
     let mut after = 0;
     let mut dropped_at = None;
@@ -914,9 +655,7 @@ fn v2_sensor_fails_while_running() {
             }
             continue;
         }
-        let p = parse_line(l.as_bytes())
-            .unwrap_or_else(|e| panic!("{l}: {e}"))
-            .unwrap();
+        let p = parse_line(l.as_bytes()).unwrap_or_else(|e| panic!("{l}: {e}")).unwrap();
         let dev = p.device.unwrap();
         let t = dev.t_us as f64 / 1e6;
         assert!(p.nodes[0].is_some(), "{l}");
@@ -930,14 +669,7 @@ fn v2_sensor_fails_while_running() {
         }
     }
     println!("sensor 1 failed at {fail_t} s: {before} lines before with both, {after} after with sensor 0 only");
-    assert!(
-        dropped_at.is_some(),
-        "no 'sensor dropped' diagnostic: {:?}",
-        lines
-            .iter()
-            .filter(|l| l.starts_with('#'))
-            .collect::<Vec<_>>()
-    );
+    assert!(dropped_at.is_some(), "no 'sensor dropped' diagnostic: {:?}", lines.iter().filter(|l| l.starts_with('#')).collect::<Vec<_>>());
     assert!(before > 50 && after > 100, "{before} {after}");
 }
 
@@ -953,14 +685,7 @@ fn v3_raw_frames_follow_the_motion() {
     let (bytes, stats) = run_raw(
         &harness,
         &elf,
-        &[
-            "--speed",
-            "0",
-            "--duration",
-            &duration.to_string(),
-            "--mag-ovf",
-            &format!("1,{ovf0},{ovf1}"),
-        ],
+        &["--speed", "0", "--duration", &duration.to_string(), "--mag-ovf", &format!("1,{ovf0},{ovf1}")],
         b"",
         b"",
         dir.path(),
@@ -971,10 +696,7 @@ fn v3_raw_frames_follow_the_motion() {
     println!("v3 diagnostics: {text:#?}");
     assert_eq!(text[0], "# SOU firmware, line v3, id N0");
     for a in ["0x68 (N0_0)", "0x69 (N0_1)"] {
-        assert!(
-            text.iter().any(|l| l.contains(a) && l.ends_with("ok, AK8963 ok")),
-            "{text:?}"
-        );
+        assert!(text.iter().any(|l| l.contains(a) && l.ends_with("ok, AK8963 ok")), "{text:?}");
     }
     assert!(text.iter().any(|l| l.starts_with("# raw frames: 200 per s")), "{text:?}");
     let last = stats.last().expect("harness stats").clone();
@@ -1002,11 +724,8 @@ fn v3_raw_frames_follow_the_motion() {
     assert_eq!(frames[0].seq, 0);
     let span = t(frames.last().unwrap()) - t(&frames[0]);
     let rate = (frames.len() - 1) as f64 / span;
-    let per_s: Vec<f64> = stats
-        .iter()
-        .filter(|l| stat(l, "t") >= 2.0 && stat(l, "frames_1s") > 0.0)
-        .map(|l| stat(l, "frames_1s"))
-        .collect();
+    let per_s: Vec<f64> =
+        stats.iter().filter(|l| stat(l, "t") >= 2.0 && stat(l, "frames_1s") > 0.0).map(|l| stat(l, "frames_1s")).collect();
     assert!(per_s.len() >= 10 && per_s.iter().all(|&n| n >= 200.0), "{per_s:?}");
     assert!(rate >= 199.99, "{rate} frames/s");
     for f in &frames {
@@ -1016,21 +735,11 @@ fn v3_raw_frames_follow_the_motion() {
     }
 
     // Magnetometer: fresh at the AK8963's 100 Hz on both; sensor 1's overflow window flagged.
-    let fresh: Vec<f64> = (0..2)
-        .map(|k| {
-            frames.iter().filter(|f| f.flags & frame::flags::mag_fresh(k) != 0).count() as f64 / span
-        })
-        .collect();
+    let fresh: Vec<f64> =
+        (0..2).map(|k| frames.iter().filter(|f| f.flags & frame::flags::mag_fresh(k) != 0).count() as f64 / span).collect();
     assert!(fresh.iter().all(|&r| (98.0..=100.5).contains(&r)), "fresh rates {fresh:?}");
-    let ovf: Vec<f64> = frames
-        .iter()
-        .filter(|f| f.flags & frame::flags::mag_overflow(1) != 0)
-        .map(t)
-        .collect();
-    assert!(
-        frames.iter().all(|f| f.flags & frame::flags::mag_overflow(0) == 0),
-        "sensor 0 never overflows"
-    );
+    let ovf: Vec<f64> = frames.iter().filter(|f| f.flags & frame::flags::mag_overflow(1) != 0).map(t).collect();
+    assert!(frames.iter().all(|f| f.flags & frame::flags::mag_overflow(0) == 0), "sensor 0 never overflows");
     assert!(
         ovf.len() >= 95 && ovf.iter().all(|&x| x >= ovf0 && x < ovf1 + 0.016),
         "overflow flags at {:?} … {:?} ({} frames)",
@@ -1043,11 +752,7 @@ fn v3_raw_frames_follow_the_motion() {
     let t_boot = t(&frames[0]);
     let bias: Vec<[f64; 3]> = (0..2)
         .map(|k| {
-            let g: Vec<[f64; 3]> = frames
-                .iter()
-                .filter(|f| t(f) < t_boot + 1.0)
-                .map(|f| physical(f, k).unwrap().1)
-                .collect();
+            let g: Vec<[f64; 3]> = frames.iter().filter(|f| t(f) < t_boot + 1.0).map(|f| physical(f, k).unwrap().1).collect();
             let n = g.len() as f64;
             [0, 1, 2].map(|i| g.iter().map(|v| v[i]).sum::<f64>() / n)
         })
@@ -1089,7 +794,10 @@ fn v3_raw_frames_follow_the_motion() {
     for (i, n) in names.iter().enumerate() {
         println!(
             "v3 counts vs the motion, {n}: mean {:.4} / {:.4}, worst {:.4} / {:.4} (sensor 0 / 1)",
-            mean(0, i), mean(1, i), e[0][i].2, e[1][i].2
+            mean(0, i),
+            mean(1, i),
+            e[0][i].2,
+            e[1][i].2
         );
     }
     // Means catch systematic errors (scale, axes, ASA, timing); worst cases are noise tails
@@ -1110,10 +818,8 @@ fn v3_raw_frames_follow_the_motion() {
     let mut err_mw = [0.0f64; 2];
     for (k, bias) in bias.iter().enumerate() {
         let mut vqf = Vqf::new(SamplePeriods { gyr_s: 0.005, acc_s: 0.005, mag_s: 0.01 }).unwrap();
-        let first = frames
-            .iter()
-            .find(|f| f.flags & frame::flags::mag_fresh(k) != 0 && f.flags & frame::flags::mag_overflow(k) == 0)
-            .unwrap();
+        let first =
+            frames.iter().find(|f| f.flags & frame::flags::mag_fresh(k) != 0 && f.flags & frame::flags::mag_overflow(k) == 0).unwrap();
         let (a, _, m) = physical(first, k).unwrap();
         let mut mw = Madgwick::<f64>::with_quaternion(0.1, Mode::Paper, mocap_fusion::from_acc_mag(a, m).unwrap());
         let mut prev: Option<u32> = None;
@@ -1144,25 +850,30 @@ fn v3_raw_frames_follow_the_motion() {
     println!(
         "v3: {} frames over {span:.2} s = {rate:.2} frames/s; magnetometer fresh {:.2}/{:.2} per s; \
          overflow frames {}; fused in the test, worst error after 5 s: VQF {:.3}°/{:.3}°, Madgwick {:.3}°/{:.3}°",
-        frames.len(), fresh[0], fresh[1], ovf.len(), err_vqf[0], err_vqf[1], err_mw[0], err_mw[1]
+        frames.len(),
+        fresh[0],
+        fresh[1],
+        ovf.len(),
+        err_vqf[0],
+        err_vqf[1],
+        err_mw[0],
+        err_mw[1]
     );
     assert!(err_vqf.iter().chain(&err_mw).all(|&e| e <= 1.0), "VQF {err_vqf:?}, Madgwick {err_mw:?}");
 
     // Timing on the unit (cycles at 16 MHz, from the probe pins).
     let us = |c: f64| c / 16.0;
-    let (rd, rd_hw, enc, frm, frm_max) = (
-        stat(&last, "rd_cyc"),
-        stat(&last, "rd_hw_us"),
-        stat(&last, "enc_cyc"),
-        stat(&last, "frm_cyc"),
-        stat(&last, "frm_max"),
-    );
+    let (rd, rd_hw, enc, frm, frm_max) =
+        (stat(&last, "rd_cyc"), stat(&last, "rd_hw_us"), stat(&last, "enc_cyc"), stat(&last, "frm_cyc"), stat(&last, "frm_max"));
     let hw_frame_max = us(frm_max) - us(rd) + rd_hw;
     println!(
         "v3 timing: two 22-byte bursts {rd:.0} cycles = {:.0} µs in simavr ({:.0} bytes on the bus), \
          ≈ {rd_hw:.0} µs on hardware at 400 kHz; encoding (CRC + COBS) {enc:.0} cycles = {:.0} µs; \
          whole frame {frm:.0} cycles = {:.0} µs mean, {frm_max:.0} max; on hardware ≈ {hw_frame_max:.0} µs of the 5000 µs period",
-        us(rd), stat(&last, "rd_bytes"), us(enc), us(frm)
+        us(rd),
+        stat(&last, "rd_bytes"),
+        us(enc),
+        us(frm)
     );
     assert!(hw_frame_max < 4000.0, "a frame would take {hw_frame_max:.0} µs on hardware");
 }
@@ -1178,16 +889,7 @@ fn v3_missing_magnetometer_failing_sensor_and_id_command() {
     let (bytes, stats) = run_raw(
         &harness,
         &elf,
-        &[
-            "--speed",
-            "0",
-            "--duration",
-            "8",
-            "--no-mag",
-            "0",
-            "--fail",
-            &format!("1,{fail_t}"),
-        ],
+        &["--speed", "0", "--duration", "8", "--no-mag", "0", "--fail", &format!("1,{fail_t}")],
         b"# raw frames",
         b"ID N7\nMAGRAW 0\n",
         dir.path(),
@@ -1279,9 +981,7 @@ async fn v3_through_the_bridge() {
     })
     .await;
     assert!(ok.is_some(), "simulation too slow; stats: {:?}", sim.stats());
-    let status = query_json(&session, &keys::bridge_status(rig), None)
-        .await
-        .expect("bridge status");
+    let status = query_json(&session, &keys::bridge_status(rig), None).await.expect("bridge status");
     let last = sim.stats().last().unwrap().clone();
     let _ = sim.child.kill();
     let _ = sim.child.wait();

@@ -12,10 +12,7 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 
 use mocap_fusion::synth::SplitMix64;
-use mocap_fusion::{
-    from_acc, from_acc_mag, ArduinoAngles, ImuSynth, Madgwick, Mode, Quat, Skip, SynthConfig,
-    UpdateKind,
-};
+use mocap_fusion::{from_acc, from_acc_mag, ArduinoAngles, ImuSynth, Madgwick, Mode, Quat, Skip, SynthConfig, UpdateKind};
 use mocap_wire::frame::{self, V3Frame};
 use mocap_wire::line::{format_v1, format_v2, parse_line};
 use mocap_wire::RawImu;
@@ -40,14 +37,7 @@ fn build_host_binary() -> Option<PathBuf> {
     let tmp = dir.join(format!("sou_host.{}", std::process::id()));
     let out = dir.join("sou_host");
     let st = Command::new("g++")
-        .args([
-            "-O2",
-            "-Wall",
-            "-Wextra",
-            "-Werror",
-            "-ffp-contract=off",
-            "-o",
-        ])
+        .args(["-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off", "-o"])
         .arg(&tmp)
         .arg(fw.join("host/sou_host.cpp"))
         .arg(fw.join("sou/madgwick.cpp"))
@@ -65,17 +55,9 @@ fn run(bin: &PathBuf, cmds: &str) -> Vec<String> {
     let dir = tempfile::tempdir().unwrap();
     let inp = dir.path().join("in.txt");
     std::fs::write(&inp, cmds).unwrap();
-    let out = Command::new(bin)
-        .stdin(std::fs::File::open(&inp).unwrap())
-        .stdout(Stdio::piped())
-        .output()
-        .unwrap();
+    let out = Command::new(bin).stdin(std::fs::File::open(&inp).unwrap()).stdout(Stdio::piped()).output().unwrap();
     assert!(out.status.success());
-    let v: Vec<String> = String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .map(str::to_string)
-        .collect();
+    let v: Vec<String> = String::from_utf8(out.stdout).unwrap().lines().map(str::to_string).collect();
     assert_eq!(v.len(), cmds.lines().count(), "one answer per command");
     v
 }
@@ -99,15 +81,10 @@ fn kind_code(k: UpdateKind) -> i32 {
 fn parse_q(ans: &str) -> (i32, Quat<f32>) {
     let f: Vec<&str> = ans.split(' ').collect();
     assert_eq!(f.len(), 5, "{ans}");
-    (
-        f[0].parse().unwrap(),
-        Quat::new(unh(f[1]), unh(f[2]), unh(f[3]), unh(f[4])),
-    )
+    (f[0].parse().unwrap(), Quat::new(unh(f[1]), unh(f[2]), unh(f[3]), unh(f[4])))
 }
 fn qdiff(a: Quat<f32>, b: Quat<f32>) -> f32 {
-    [(a.w - b.w), (a.x - b.x), (a.y - b.y), (a.z - b.z)]
-        .iter()
-        .fold(0.0f32, |m, d| m.max(d.abs()))
+    [(a.w - b.w), (a.x - b.x), (a.y - b.y), (a.z - b.z)].iter().fold(0.0f32, |m, d| m.max(d.abs()))
 }
 
 type Step = ([f32; 3], [f32; 3], Option<[f32; 3]>, f32);
@@ -123,15 +100,9 @@ fn trajectory(seed: u64, n: usize) -> Vec<Step> {
     for i in 0..n {
         let dt = r.range(0.010, 0.017);
         t += dt;
-        let w = [
-            1.5 * (0.7 * t).sin(),
-            1.0 * (1.3 * t).cos(),
-            2.0 * (0.4 * t).sin(),
-        ];
+        let w = [1.5 * (0.7 * t).sin(), 1.0 * (1.3 * t).cos(), 2.0 * (0.4 * t).sin()];
         let n_ = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
-        let q_new = (q * Quat::from_axis_angle(w, n_ * dt))
-            .normalized()
-            .unwrap();
+        let q_new = (q * Quat::from_axis_angle(w, n_ * dt)).normalized().unwrap();
         let s = synth.sample(q, q_new, dt);
         q = q_new;
         let f3 = |v: [f64; 3]| [v[0] as f32, v[1] as f32, v[2] as f32];
@@ -196,10 +167,7 @@ fn madgwick_matches_the_rust_core() {
         let ans = run(&bin, &cmds);
         let (ok, qa) = parse_q(&ans[1]);
         assert_eq!(ok, 1);
-        assert!(
-            qdiff(qa, q0) <= 1e-6,
-            "from_acc_mag: host {qa:?} rust {q0:?}"
-        );
+        assert!(qdiff(qa, q0) <= 1e-6, "from_acc_mag: host {qa:?} rust {q0:?}");
         assert!(ans[2] == "ok 1");
         for (i, (a, (kind, q))) in ans[3..].iter().zip(&expect).enumerate() {
             let (hk, hq) = parse_q(a);
@@ -212,9 +180,7 @@ fn madgwick_matches_the_rust_core() {
             identical += (hq == *q) as usize;
         }
     }
-    println!(
-        "Madgwick paper mode f32: {steps} updates, max |Δq| = {worst:e}, {identical} bit-identical"
-    );
+    println!("Madgwick paper mode f32: {steps} updates, max |Δq| = {worst:e}, {identical} bit-identical");
 }
 
 #[test]
@@ -240,17 +206,7 @@ fn initial_orientation_and_angles_match() {
             a = [9.81, 0.0, 0.0]; // x axis vertical: from_acc's fallback
         }
         let qf: Quat<f32> = q.cast();
-        writeln!(
-            cmds,
-            "A {} {} {} {} {} {}",
-            h(a[0]),
-            h(a[1]),
-            h(a[2]),
-            h(m[0]),
-            h(m[1]),
-            h(m[2])
-        )
-        .unwrap();
+        writeln!(cmds, "A {} {} {} {} {} {}", h(a[0]), h(a[1]), h(a[2]), h(m[0]), h(m[1]), h(m[2])).unwrap();
         writeln!(cmds, "G {} {} {}", h(a[0]), h(a[1]), h(a[2])).unwrap();
         writeln!(cmds, "E {} {} {} {}", h(qf.w), h(qf.x), h(qf.y), h(qf.z)).unwrap();
         expect.push((from_acc_mag(a, m), from_acc(a), qf));
@@ -262,10 +218,7 @@ fn initial_orientation_and_angles_match() {
             match want {
                 Some(w) => {
                     assert_eq!(ok, 1, "case {i}/{k}");
-                    assert!(
-                        qdiff(hq, *w) <= 1e-6,
-                        "case {i}/{k}: host {hq:?} rust {w:?}"
-                    );
+                    assert!(qdiff(hq, *w) <= 1e-6, "case {i}/{k}: host {hq:?} rust {w:?}");
                 }
                 None => assert_eq!(ok, 0, "case {i}/{k}"),
             }
@@ -285,10 +238,7 @@ fn lines_are_identical_to_mocap_wire() {
     let mut cmds = String::new();
     let mut expect = Vec::new();
     // Edge values: exact ties (round half to even), negative zero, values that round to ±0, ends.
-    let edges: [f32; 14] = [
-        0.125, 0.375, -0.125, 2.675, -0.0, -0.001, -0.004999, 359.995, 360.0, 0.0, -180.0, 180.0,
-        90.0, -90.0,
-    ];
+    let edges: [f32; 14] = [0.125, 0.375, -0.125, 2.675, -0.0, -0.001, -0.004999, 359.995, 360.0, 0.0, -180.0, 180.0, 90.0, -90.0];
     for i in 0..600 {
         let mut e = [
             r.range(0.0, 360.0) as f32,
@@ -304,29 +254,15 @@ fn lines_are_identical_to_mocap_wire() {
             e[0] = edges[i].abs();
         }
         let sou = ["N0", "N5", "Z9", "abc123DEF4567890"][i % 4];
-        writeln!(
-            cmds,
-            "V1 {sou} {}",
-            e.iter().map(|v| h(*v)).collect::<Vec<_>>().join(" ")
-        )
-        .unwrap();
+        writeln!(cmds, "V1 {sou} {}", e.iter().map(|v| h(*v)).collect::<Vec<_>>().join(" ")).unwrap();
         let d = |k: usize| e[k] as f64;
         expect.push(format_v1(sou, [d(0), d(1), d(2)], [d(3), d(4), d(5)]));
     }
-    let smalls: [f32; 8] = [
-        4.9e-6, -4.9e-6, 5.1e-6, -5.1e-6, -0.0, 0.000015, -0.000025, 1.0,
-    ];
+    let smalls: [f32; 8] = [4.9e-6, -4.9e-6, 5.1e-6, -5.1e-6, -0.0, 0.000015, -0.000025, 1.0];
     for i in 0..600 {
         let mut q = [[0f32; 4]; 2];
         for qk in q.iter_mut() {
-            let v = Quat::<f64>::new(
-                r.range(-1.0, 1.0),
-                r.range(-1.0, 1.0),
-                r.range(-1.0, 1.0),
-                r.range(-1.0, 1.0),
-            )
-            .normalized()
-            .unwrap();
+            let v = Quat::<f64>::new(r.range(-1.0, 1.0), r.range(-1.0, 1.0), r.range(-1.0, 1.0), r.range(-1.0, 1.0)).normalized().unwrap();
             *qk = [v.w as f32, v.x as f32, v.y as f32, v.z as f32];
         }
         if i < 8 {
@@ -335,11 +271,7 @@ fn lines_are_identical_to_mocap_wire() {
         }
         let present = [i % 5 != 3, i % 7 != 4];
         let seq = [0u32, u32::MAX, 41][i % 3].wrapping_add((r.uniform() * 1e9) as u32 * (i > 3) as u32);
-        let t = if i == 1 {
-            u32::MAX
-        } else {
-            (r.uniform() * 4.2e9) as u32
-        };
+        let t = if i == 1 { u32::MAX } else { (r.uniform() * 4.2e9) as u32 };
         let mf = (r.uniform() * 16.0) as u8 & 0x0f;
         let sou = ["N3", "N0", "X12345678901234Y"][i % 3];
         writeln!(
@@ -351,16 +283,7 @@ fn lines_are_identical_to_mocap_wire() {
             q[1].iter().map(|v| h(*v)).collect::<Vec<_>>().join(" ")
         )
         .unwrap();
-        let qd = |k: usize| {
-            present[k].then(|| {
-                [
-                    q[k][0] as f64,
-                    q[k][1] as f64,
-                    q[k][2] as f64,
-                    q[k][3] as f64,
-                ]
-            })
-        };
+        let qd = |k: usize| present[k].then(|| [q[k][0] as f64, q[k][1] as f64, q[k][2] as f64, q[k][3] as f64]);
         expect.push(format_v2(sou, seq, t, mf, [qd(0), qd(1)]));
     }
     let ans = run(&bin, &cmds);
@@ -386,21 +309,13 @@ fn generated_mag_cal_header_compiles() {
         .map(|i| {
             let t = i as f64 * 0.1;
             let (la, lo) = (1.4 * (2.0 * t).sin(), t);
-            [
-                40.0 * la.cos() * lo.cos() + 5.0,
-                55.0 * la.cos() * lo.sin() - 3.0,
-                47.0 * la.sin() + 1.0,
-            ]
+            [40.0 * la.cos() * lo.cos() + 5.0, 55.0 * la.cos() * lo.sin() - 3.0, 47.0 * la.sin() + 1.0]
         })
         .collect();
     let cal = mocap_magcal::fit(&pts).unwrap();
-    for (name, header) in [
-        ("generated", cal.to_c_header()),
-        (
-            "committed",
-            std::fs::read_to_string(firmware_dir().join("sou/mag_cal.h")).unwrap(),
-        ),
-    ] {
+    for (name, header) in
+        [("generated", cal.to_c_header()), ("committed", std::fs::read_to_string(firmware_dir().join("sou/mag_cal.h")).unwrap())]
+    {
         std::fs::write(dir.path().join("mag_cal.h"), &header).unwrap();
         let src = dir.path().join("t.cpp");
         std::fs::write(
@@ -411,26 +326,13 @@ fn generated_mag_cal_header_compiles() {
         )
         .unwrap();
         let exe = dir.path().join("t");
-        let st = Command::new("g++")
-            .arg("-Wall")
-            .arg("-Werror")
-            .arg("-o")
-            .arg(&exe)
-            .arg(&src)
-            .status()
-            .unwrap();
+        let st = Command::new("g++").arg("-Wall").arg("-Werror").arg("-o").arg(&exe).arg(&src).status().unwrap();
         assert!(st.success(), "{name} header does not compile:\n{header}");
         let out = String::from_utf8(Command::new(&exe).output().unwrap().stdout).unwrap();
         let v: Vec<f64> = out.split_whitespace().map(|x| x.parse().unwrap()).collect();
         if name == "generated" {
-            assert!(
-                (v[0] - cal.offset[0]).abs() < 1e-4 && (v[1] - cal.offset[2]).abs() < 1e-4,
-                "{out}"
-            );
-            assert!(
-                (v[2] - cal.soft[0][0]).abs() < 1e-5 && (v[3] - cal.soft[2][1]).abs() < 1e-5,
-                "{out}"
-            );
+            assert!((v[0] - cal.offset[0]).abs() < 1e-4 && (v[1] - cal.offset[2]).abs() < 1e-4, "{out}");
+            assert!((v[2] - cal.soft[0][0]).abs() < 1e-5 && (v[3] - cal.soft[2][1]).abs() < 1e-5, "{out}");
         } else {
             assert_eq!(v, vec![0.0, 0.0, 1.0, 0.0]);
         }
@@ -466,24 +368,15 @@ fn v3_cmd(f: &V3Frame) -> String {
 fn v3_golden_frame() {
     let Some(bin) = host_binary() else { return };
     // Issue 12 / docs/wire.md, written out here as the contract states it.
-    let raw = format!(
-        "03024e3304030201f0ffffff050f0008ffff0000a4005cff0000850038ffd4fe{}a673",
-        "00".repeat(18)
-    );
-    let wire = format!(
-        "0f03024e3304030201f0ffffff050f0408ffff0102a4035cff0102850538ffd4fe{}03a67300",
-        "01".repeat(17)
-    );
+    let raw = format!("03024e3304030201f0ffffff050f0008ffff0000a4005cff0000850038ffd4fe{}a673", "00".repeat(18));
+    let wire = format!("0f03024e3304030201f0ffffff050f0408ffff0102a4035cff0102850538ffd4fe{}03a67300", "01".repeat(17));
     let f = V3Frame {
         sou: "N3".into(),
         seq: 0x0102_0304,
         t_us: 0xFFFF_FFF0,
         flags: frame::flags::S0_PRESENT | frame::flags::S0_MAG_FRESH,
         ranges: frame::ranges::FULL,
-        sensors: [
-            Some(RawImu::from_counts([2048, -1, 0, 164, -164, 0, 133, -200, -300])),
-            None,
-        ],
+        sensors: [Some(RawImu::from_counts([2048, -1, 0, 164, -164, 0, 133, -200, -300])), None],
     };
     let ans = run(&bin, &v3_cmd(&f));
     assert_eq!(ans[0], format!("{raw} {wire}"));
@@ -502,10 +395,7 @@ fn v3_golden_frame() {
         b.extend_from_slice(&v.to_le_bytes());
     }
     b.push(0x10);
-    let ans = run(
-        &bin,
-        &format!("R 0 80 80 80\nP N3 16909060 4294967280 {} -\n", hex(&b)),
-    );
+    let ans = run(&bin, &format!("R 0 80 80 80\nP N3 16909060 4294967280 {} -\n", hex(&b)));
     assert_eq!(ans[1], wire);
 }
 
@@ -524,15 +414,16 @@ fn v3_frames_match_mocap_wire() {
                 c[(r.next_u64() % c.len() as u64) as usize] as char
             })
             .collect();
-        let mut counts = |k: u64| -> [i16; 9] {
-            std::array::from_fn(|j| {
-                if (i + j as u64 + k).is_multiple_of(7) {
-                    edge[(r.next_u64() % 5) as usize]
-                } else {
-                    r.next_u64() as i16
-                }
-            })
-        };
+        let mut counts =
+            |k: u64| -> [i16; 9] {
+                std::array::from_fn(|j| {
+                    if (i + j as u64 + k).is_multiple_of(7) {
+                        edge[(r.next_u64() % 5) as usize]
+                    } else {
+                        r.next_u64() as i16
+                    }
+                })
+            };
         let s0 = counts(0);
         let s1 = counts(3);
         let pres = r.next_u64() % 4;
@@ -544,10 +435,7 @@ fn v3_frames_match_mocap_wire() {
             // Any byte, reserved bits included: both encoders keep only what the contract allows.
             flags: r.next_u64() as u8,
             ranges: r.next_u64() as u8,
-            sensors: [
-                (pres & 1 != 0).then(|| RawImu::from_counts(s0)),
-                (pres & 2 != 0).then(|| RawImu::from_counts(s1)),
-            ],
+            sensors: [(pres & 1 != 0).then(|| RawImu::from_counts(s0)), (pres & 2 != 0).then(|| RawImu::from_counts(s1))],
         });
     }
     let cmds: String = frames.iter().map(v3_cmd).collect();
@@ -619,8 +507,7 @@ impl MagModel {
             self.ovf = b[21] & 0x08 != 0;
         }
         c[6..].copy_from_slice(&self.mag);
-        let bits = if fresh { frame::flags::S0_MAG_FRESH } else { 0 }
-            | if self.ovf { frame::flags::S0_MAG_OVERFLOW } else { 0 };
+        let bits = if fresh { frame::flags::S0_MAG_FRESH } else { 0 } | if self.ovf { frame::flags::S0_MAG_OVERFLOW } else { 0 };
         (c, bits)
     }
 }
@@ -631,10 +518,8 @@ fn v3_register_bursts_make_the_same_frames() {
     let mut r = SplitMix64::new(0xb0b);
     let asa = [[0xB0u8, 0x80, 0x70], [0x00, 0xFF, 0x81]];
     let mut model = asa.map(|a| MagModel { asa: a, last_h: [0; 6], mag: [0; 3], ovf: false });
-    let mut cmds = format!(
-        "R 0 {:02x} {:02x} {:02x}\nR 1 {:02x} {:02x} {:02x}\n",
-        asa[0][0], asa[0][1], asa[0][2], asa[1][0], asa[1][1], asa[1][2]
-    );
+    let mut cmds =
+        format!("R 0 {:02x} {:02x} {:02x}\nR 1 {:02x} {:02x} {:02x}\n", asa[0][0], asa[0][1], asa[0][2], asa[1][0], asa[1][1], asa[1][2]);
     let mut want = vec![String::from("ok"), String::from("ok")];
     // Each sensor's AK8963 makes a new sample every other burst (100 Hz vs 200 Hz); DRDY is seen
     // for only some of them (the MPU's master re-reads at 1 kHz), sometimes a new sample repeats

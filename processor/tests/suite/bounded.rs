@@ -251,8 +251,7 @@ fn dirty_logs_give_the_same_bytes_reports_and_summaries() {
         for t in tunings() {
             assert_eq!(bounded::summary_file(&path, o, t).unwrap().to_string(), summarize(&c).to_string(), "{o:?}");
             let mut report = Vec::new();
-            let (scan, _) =
-                bounded::scan(&path, &c.origin, o, &[], Some(&mut report), false, t, &mut |_| {}).unwrap();
+            let (scan, _) = bounded::scan(&path, &c.origin, o, &[], Some(&mut report), false, t, &mut |_| {}).unwrap();
             report.extend_from_slice(bounded::report_footer(&scan).as_bytes());
             assert!(String::from_utf8(report).unwrap() == c.report(), "{o:?} {t:?}: the report differs");
         }
@@ -287,8 +286,7 @@ fn sorted_logs_parse_each_chunk_once() {
     let path = d.0.join("raw.csv");
     std::fs::write(&path, synth(30.0, 2)).unwrap();
     let t = Tuning { chunk_bytes: 3000, cache_chunks: 2, piece_bytes: 4096 };
-    let (_, stats) =
-        bounded_run(&path, &CleanOptions::default(), &Body::table1(), &PipelineConfig::default(), t).unwrap();
+    let (_, stats) = bounded_run(&path, &CleanOptions::default(), &Body::table1(), &PipelineConfig::default(), t).unwrap();
     assert!(stats.chunks > 60, "{}", stats.chunks);
     assert_eq!(stats.parsed, stats.chunks as u64);
 }
@@ -300,8 +298,7 @@ fn errors_are_the_same() {
     let v = lines(&synth(20.0, 6));
     let t0 = v[0].1;
     // N3 stops at 5 s, N4 starts at 8 s: nothing to resample in common.
-    let kept: Vec<_> =
-        v.into_iter().filter(|(s, t, _)| !(s == "N3" && t - t0 > 5000.0 || s == "N4" && t - t0 < 8000.0)).collect();
+    let kept: Vec<_> = v.into_iter().filter(|(s, t, _)| !(s == "N3" && t - t0 > 5000.0 || s == "N4" && t - t0 < 8000.0)).collect();
     std::fs::write(&path, join(&kept)).unwrap();
     let b = Body::table1();
     let o = CleanOptions::default();
@@ -352,11 +349,7 @@ fn global_stages_are_refused_not_approximated() {
     std::fs::write(&path, synth(5.0, 1)).unwrap();
     for cfg in [
         PipelineConfig { smooth: "fft:threshold=0.5,keep=0.3".parse().unwrap(), ..Default::default() },
-        PipelineConfig {
-            relative: mocap_process::RelativeMode::Euler,
-            smooth: "none".parse().unwrap(),
-            ..Default::default()
-        },
+        PipelineConfig { relative: mocap_process::RelativeMode::Euler, smooth: "none".parse().unwrap(), ..Default::default() },
         PipelineConfig { keep_raw: true, ..Default::default() },
     ] {
         let e = bounded_run(&path, &CleanOptions::default(), &Body::table1(), &cfg, Tuning::default()).unwrap_err();

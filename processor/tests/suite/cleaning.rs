@@ -110,31 +110,22 @@ fn bad_input_is_a_clear_error() {
     let e = clean_bytes(b"", "empty.csv", &CleanOptions::default()).unwrap_err().to_string();
     assert!(e.contains("empty.csv") && e.contains("no clean samples"), "{e}");
     let e = clean_bytes(b"junk\nnan,N0,1,2,3,4,5,6\n", "bad.csv", &CleanOptions::default()).unwrap_err().to_string();
-    assert!(
-        e.contains("bad.csv") && e.contains("2 dropped: 1 field_count, 1 bad_time; the first, line 1: \"junk\""),
-        "{e}"
-    );
+    assert!(e.contains("bad.csv") && e.contains("2 dropped: 1 field_count, 1 bad_time; the first, line 1: \"junk\""), "{e}");
     let back = "100,N0,1,0,0,0,0,0\n140,N0,1,0,0,0,0,0\n120,N0,1,0,0,0,0,0\n";
     let e = clean_bytes(back.as_bytes(), "back.csv", &CleanOptions::default()).unwrap_err();
     assert!(matches!(e, CleanError::Backwards { line: 3, .. }), "{e:?}");
     let msg = e.to_string();
     assert!(msg.contains("back.csv:3") && msg.contains("N0") && msg.contains("backwards"), "{msg}");
-    let c =
-        clean_bytes(back.as_bytes(), "back.csv", &CleanOptions { drop_backwards: true, ..Default::default() }).unwrap();
+    let c = clean_bytes(back.as_bytes(), "back.csv", &CleanOptions { drop_backwards: true, ..Default::default() }).unwrap();
     assert_eq!(c.dropped[0].reason, DropReason::TimeBackwards);
-    assert!(clean_bytes(b"0,N0,1,0,0,0,0,0\n", "x", &CleanOptions { skip_seconds: f64::NAN, ..Default::default() })
-        .is_err());
+    assert!(clean_bytes(b"0,N0,1,0,0,0,0,0\n", "x", &CleanOptions { skip_seconds: f64::NAN, ..Default::default() }).is_err());
 }
 
 /// The fast path accepts exactly what the wire crate's parser accepts, with the same numbers.
 #[test]
 fn fast_path_agrees_with_the_wire_parser() {
-    let base = [
-        "N1,359.99,-12.50,170.25,0.00,90.00,-180.00",
-        "N0,360,-90,180,0,90,-180",
-        "A7b,1,2,3,4,5,6",
-        "N1234567890123456,1,2,3,4,5,6",
-    ];
+    let base =
+        ["N1,359.99,-12.50,170.25,0.00,90.00,-180.00", "N0,360,-90,180,0,90,-180", "A7b,1,2,3,4,5,6", "N1234567890123456,1,2,3,4,5,6"];
     let junk = ["", "-", ".", "1", "9", ",", "e", "x", " ", "+", "\t", "#", "$", "0.", "-0", "360.001", "\u{e9}"];
     let mut rng = mocap_process::synth::Rng::new(3);
     let mut checked = 0;
@@ -147,9 +138,7 @@ fn fast_path_agrees_with_the_wire_parser() {
                     0 if pos < s.len() => {
                         s.remove(pos);
                     }
-                    1 if pos < s.len() => {
-                        s[pos] = junk[rng.next_u64() as usize % junk.len()].chars().next().unwrap_or('1')
-                    }
+                    1 if pos < s.len() => s[pos] = junk[rng.next_u64() as usize % junk.len()].chars().next().unwrap_or('1'),
                     _ => {
                         for c in junk[rng.next_u64() as usize % junk.len()].chars().rev() {
                             s.insert(pos, c);

@@ -98,10 +98,7 @@ fn session_directory_header_and_stdout() {
     let o = run(&["summary", d.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
     let s = String::from_utf8(o.stdout).unwrap();
-    assert!(
-        s.starts_with("Time Frame: ") && s.contains("Node Count: 6\n") && s.contains("Node: N5|Data Count: "),
-        "{s}"
-    );
+    assert!(s.starts_with("Time Frame: ") && s.contains("Node Count: 6\n") && s.contains("Node: N5|Data Count: "), "{s}");
     let o = run(&["run", d.to_str().unwrap(), "-o", "-", "--rate", "30", "--smooth", "one-euro:mincutoff=5,beta=2"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(String::from_utf8(o.stdout).unwrap().starts_with("t_ms,node,parent,"));
@@ -148,10 +145,7 @@ fn bad_input_fails_clearly() {
     std::fs::write(&body, r#"{"name":"dog","nodes":[{"id":"N0_0","parent":null,"segment":"a","offset":[0,0,0],"direction":[1,0,0],"length":1},{"id":"N0_1","parent":"N7_0","segment":"b","offset":[0,0,0],"direction":[1,0,0],"length":1}]}"#).unwrap();
     assert_clean_failure(&run(&["error-budget", "--body", body.to_str().unwrap()]), &["dog.json", "N7_0"]);
     // A T-pose interval without data, a bad smoothing spec, euler mode with a quaternion smoother.
-    assert_clean_failure(
-        &run(&["run", part.to_str().unwrap(), "-o", "-", "--body", "/nonexistent.json"]),
-        &["/nonexistent.json"],
-    );
+    assert_clean_failure(&run(&["run", part.to_str().unwrap(), "-o", "-", "--body", "/nonexistent.json"]), &["/nonexistent.json"]);
     let raw = synth_file(&d, false);
     assert_clean_failure(&run(&["run", raw.to_str().unwrap(), "-o", "-", "--tpose", "100:101"]), &["--tpose", "N0_0"]);
     let o = run(&["run", raw.to_str().unwrap(), "-o", "-", "--smooth", "gaussian:sigma=1,2"]);

@@ -71,7 +71,11 @@ fn magcal_writes_a_header_that_undoes_the_distortion() {
     let h = std::fs::read_to_string(&out).unwrap();
     assert!(h.contains("OFFSET") || h.contains("offset"), "{h}");
     let cal = mocap_magcal::fit_file(&input).unwrap();
-    assert!((cal.offset[0] - 12.0).abs() < 0.5 && (cal.offset[1] + 7.0).abs() < 0.5 && (cal.offset[2] - 20.0).abs() < 0.5, "{:?}", cal.offset);
+    assert!(
+        (cal.offset[0] - 12.0).abs() < 0.5 && (cal.offset[1] + 7.0).abs() < 0.5 && (cal.offset[2] - 20.0).abs() < 0.5,
+        "{:?}",
+        cal.offset
+    );
     std::fs::write(&input, "mag_x,mag_y\n1,2\n").unwrap();
     let o = bin().args(["magcal", input.to_str().unwrap(), "-o", out.to_str().unwrap()]).output().unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("mag_z"), "{}", String::from_utf8_lossy(&o.stderr));

@@ -20,7 +20,9 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use mocap_body::rotation::{from_wxyz, to_wxyz, Rot};
-use mocap_process::heading::{correct_hinge, HeadingSettings, HeadingState, HingeAxes, HingeConstraint, HingeInputs, JointAxes, TwoDofAxes};
+use mocap_process::heading::{
+    correct_hinge, HeadingSettings, HeadingState, HingeAxes, HingeConstraint, HingeInputs, JointAxes, TwoDofAxes,
+};
 use nalgebra::{UnitQuaternion, Vector3};
 
 const RATE: f64 = 100.0;
@@ -112,18 +114,19 @@ fn elbow_segments(t: f64) -> (Rot, Rot) {
 }
 
 fn simulate() -> Hinge {
-    simulate_joint(segments, |m| HingeAxes { parent: (m[0].inverse() * Vector3::y()).into(), child: (m[1].inverse() * Vector3::y()).into() }.into())
+    simulate_joint(segments, |m| {
+        HingeAxes { parent: (m[0].inverse() * Vector3::y()).into(), child: (m[1].inverse() * Vector3::y()).into() }.into()
+    })
 }
 
 fn simulate_elbow() -> Hinge {
-    simulate_joint(elbow_segments, |m| TwoDofAxes { parent: (m[0].inverse() * Vector3::z()).into(), child: (m[1].inverse() * -Vector3::y()).into() }.into())
+    simulate_joint(elbow_segments, |m| {
+        TwoDofAxes { parent: (m[0].inverse() * Vector3::z()).into(), child: (m[1].inverse() * -Vector3::y()).into() }.into()
+    })
 }
 
 fn simulate_joint(segments: fn(f64) -> (Rot, Rot), axes: impl Fn(&[Rot; 2]) -> JointAxes) -> Hinge {
-    let mounts = [
-        rot(Vector3::new(0.3, -0.8, 0.5), 1.9),
-        rot(Vector3::new(-0.6, 0.2, 0.9), 2.6),
-    ];
+    let mounts = [rot(Vector3::new(0.3, -0.8, 0.5), 1.9), rot(Vector3::new(-0.6, 0.2, 0.9), 2.6)];
     let drift = |s: usize, t: f64| -> f64 {
         if s == 0 {
             (10.0 - 10.0 * t / SECONDS).to_radians()
@@ -190,7 +193,10 @@ fn python_with_qmt() -> Option<String> {
 
 fn read_csv(path: &std::path::Path) -> Vec<Vec<f64>> {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    text.lines().skip(1).map(|l| l.split(',').map(|v| v.parse().unwrap_or_else(|_| panic!("{}: bad number {v:?}", path.display()))).collect()).collect()
+    text.lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap_or_else(|_| panic!("{}: bad number {v:?}", path.display()))).collect())
+        .collect()
 }
 
 fn wrapped_deg(a: f64) -> f64 {
@@ -215,7 +221,16 @@ fn run_qmt(py: &str, h: &Hinge, joint: &str) -> (tempfile::TempDir, PathBuf) {
     std::fs::write(&input, text).expect("write inputs");
     let out = tmp.path().join("qmt");
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/ref/heading_qmt_ref.py");
-    let o = Command::new(py).arg(&script).arg("--input").arg(&input).arg("--out").arg(&out).arg("--joint").arg(joint).output().expect("run python");
+    let o = Command::new(py)
+        .arg(&script)
+        .arg("--input")
+        .arg(&input)
+        .arg("--out")
+        .arg(&out)
+        .arg("--joint")
+        .arg(joint)
+        .output()
+        .expect("run python");
     assert!(o.status.success(), "heading_qmt_ref.py: {}", String::from_utf8_lossy(&o.stderr));
     (tmp, out)
 }
@@ -299,7 +314,10 @@ fn issue23_two_dof_heading_correction_removes_the_heading_drift_from_the_elbow()
     let out = correct_hinge(&HeadingSettings::default(), h.axes, inputs(&h)).expect("correct_hinge");
     let mut line = format!("elbow relative-orientation error: uncorrected max {before:.1}° after 10 s; 2-DoF corrected");
     for (from, to, what) in [(10.0, 20.0, "10–20 s"), (20.0, 30.0, "20–30 s (15° step at 20 s)"), (30.0, SECONDS, "30–60 s")] {
-        let errs: Vec<f64> = (0..h.t.len()).filter(|&i| h.t[i] >= from && h.t[i] < to).map(|i| relative_error_deg(&h, i, out.q_child_corrected[i])).collect();
+        let errs: Vec<f64> = (0..h.t.len())
+            .filter(|&i| h.t[i] >= from && h.t[i] < to)
+            .map(|i| relative_error_deg(&h, i, out.q_child_corrected[i]))
+            .collect();
         assert!(errs.iter().all(|e| e.is_finite()), "not finite");
         let mean = errs.iter().sum::<f64>() / errs.len() as f64;
         let max = errs.iter().copied().fold(0.0, f64::max);

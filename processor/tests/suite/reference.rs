@@ -41,8 +41,7 @@ fn cartesian_gaussian_equals_scipy_within_1e9_degrees() {
         let (sigma, deg, out) = (c["sigma"].as_f64().unwrap(), vec(&c["deg"]), vec(&c["out_deg"]));
         let got = gaussian_angles(&deg, sigma);
         // Compare as angles (±180 are the same).
-        let d =
-            got.iter().zip(&out).map(|(a, b)| ((a - b + 540.0).rem_euclid(360.0) - 180.0).abs()).fold(0.0, f64::max);
+        let d = got.iter().zip(&out).map(|(a, b)| ((a - b + 540.0).rem_euclid(360.0) - 180.0).abs()).fold(0.0, f64::max);
         assert!(d <= 1e-9, "sigma={sigma}: {d:e}");
     }
 }

@@ -48,7 +48,8 @@ fn write_session(dir: &Path, units: &[Unit], extra: &[(String, Vec<u8>, u64)]) {
     }
     msgs.sort_by(|a, b| (a.0, &a.1).cmp(&(b.0, &b.1)));
     let f = std::fs::File::create(dir.join("samples.mcap")).unwrap();
-    let mut w = mcap::WriteOptions::new().compression(None).profile("").chunk_size(Some(16 << 10)).create(std::io::BufWriter::new(f)).unwrap();
+    let mut w =
+        mcap::WriteOptions::new().compression(None).profile("").chunk_size(Some(16 << 10)).create(std::io::BufWriter::new(f)).unwrap();
     let raw_schema = w.add_schema("mocap_wire::RawSample", "", b"postcard").unwrap();
     let sou_schema = w.add_schema("mocap_wire::SouSample", "", b"postcard").unwrap();
     let mut ch: BTreeMap<String, u16> = BTreeMap::new();
@@ -63,8 +64,10 @@ fn write_session(dir: &Path, units: &[Unit], extra: &[(String, Vec<u8>, u64)]) {
     w.finish().unwrap();
     let streams: Vec<serde_json::Value> = units
         .iter()
-        .map(|u| serde_json::json!({"rig": u.rig, "kind": "raw", "sou": u.frames[0].frame.sou, "epoch": u.epoch, "first_seq": 0,
-            "last_seq": u.frames.len() - 1, "received": u.frames.len(), "recovered": 0, "lost": 0, "lost_ranges": [], "duplicates": 0}))
+        .map(|u| {
+            serde_json::json!({"rig": u.rig, "kind": "raw", "sou": u.frames[0].frame.sou, "epoch": u.epoch, "first_seq": 0,
+            "last_seq": u.frames.len() - 1, "received": u.frames.len(), "recovered": 0, "lost": 0, "lost_ranges": [], "duplicates": 0})
+        })
         .collect();
     let meta = serde_json::json!({"format": 1, "name": "synthetic", "recorder": "test", "status": "stopped", "rigs": ["r"],
         "streams": streams, "notes": [], "body": null});
@@ -362,7 +365,8 @@ fn magcal_session_recovers_hard_and_soft_iron_and_keeps_other_entries() {
     let unit = Unit { rig: "r", frames: frames(&cfg), epoch: 5, t0: T0 };
     write_session(&src, std::slice::from_ref(&unit), &[]);
     let cal = d.path().join("cal.json");
-    std::fs::write(&cal, r#"{"format": 1, "sensors": {"N5_0": {"gyro_bias_dps": [0.5, 0, 0]}, "N3_0": {"acc_scale": [1, 1.01, 1]}}}"#).unwrap();
+    std::fs::write(&cal, r#"{"format": 1, "sensors": {"N5_0": {"gyro_bias_dps": [0.5, 0, 0]}, "N3_0": {"acc_scale": [1, 1.01, 1]}}}"#)
+        .unwrap();
     let (ok, text) = run(&["magcal", src.to_str().unwrap(), "--sou", "N3", "-o", cal.to_str().unwrap()]);
     assert!(ok, "{text}");
     println!("{text}");
@@ -431,4 +435,3 @@ fn magcal_session_refuses_a_motion_that_does_not_cover_the_sphere() {
     let (ok, text) = run(&["magcal", src.to_str().unwrap()]);
     assert!(!ok && text.contains("--sou"), "{text}");
 }
-

@@ -104,10 +104,7 @@ fn default_smoothing_beats_none() {
 #[test]
 fn euler_subtraction_errs_on_compound_arm_motion_where_quaternions_do_not() {
     // Sensors aligned with their segments and no T-pose, so only the relative method differs.
-    let s = Synth::new(
-        Body::table1(),
-        SynthConfig { mounting_deg: 0.0, heading_deg: 0.0, amplitude: 1.4, seed: 7, ..Default::default() },
-    );
+    let s = Synth::new(Body::table1(), SynthConfig { mounting_deg: 0.0, heading_deg: 0.0, amplitude: 1.4, seed: 7, ..Default::default() });
     let (pq, t0) = run(&s, &cfg(RelativeMode::Quat, None, "none"));
     let (pe, _) = run(&s, &cfg(RelativeMode::Euler, None, "none"));
     let (eq, ee) = (mean_of(&errors(&s, &pq, t0), &ARMS), mean_of(&errors(&s, &pe, t0), &ARMS));

@@ -19,7 +19,6 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_mocap-process"))
 }
 
-
 fn python_with_vqf() -> Option<String> {
     let candidates: Vec<String> = std::env::var("MOCAP_REF_PYTHON").into_iter().chain(["python3".to_string()]).collect();
     candidates.into_iter().find(|py| {
@@ -74,7 +73,8 @@ fn regression_issue12_fuse_vqf_and_vqf_offline_equal_the_reference_on_all_broad_
     assert_eq!(trials.len(), 15);
     let tmp = tempfile::tempdir().unwrap();
     let refdir = tmp.path().join("ref");
-    let script = PathBuf::from(&*std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into())).join("../crates/mocap-fusion/tests/ref/gen_vqf_ref.py");
+    let script = PathBuf::from(&*std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").into()))
+        .join("../crates/mocap-fusion/tests/ref/gen_vqf_ref.py");
     let o = Command::new(&py).arg(&script).arg("--broad").arg(&dir).arg("--out").arg(&refdir).output().unwrap();
     assert!(o.status.success(), "gen_vqf_ref.py: {}", String::from_utf8_lossy(&o.stderr));
     // BROAD's rate, written so that it parses back to the same f64 as the reference's 2000/7.

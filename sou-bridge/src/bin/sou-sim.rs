@@ -115,7 +115,12 @@ fn real_main() -> anyhow::Result<()> {
     }
     for m in &c.magnets {
         if c.body.index_of(&m.node).is_none() {
-            anyhow::bail!("--magnet {}: the body has no node {:?} (its nodes: {:?})", m.node, m.node, c.body.nodes().iter().map(|n| n.id.as_str()).collect::<Vec<_>>());
+            anyhow::bail!(
+                "--magnet {}: the body has no node {:?} (its nodes: {:?})",
+                m.node,
+                m.node,
+                c.body.nodes().iter().map(|n| n.id.as_str()).collect::<Vec<_>>()
+            );
         }
     }
     let stop = Arc::new(AtomicBool::new(false));

@@ -112,10 +112,7 @@ async fn real_main() -> anyhow::Result<()> {
         keys::check_chunk("--rig", &cli.rig).map_err(|e| anyhow::anyhow!("--control needs one rig: {e}"))?;
         return query(&session, &keys::bridge_control(&cli.rig), Some(cmd), true).await;
     }
-    let sub = session
-        .declare_subscriber(keys::sou_all(&cli.rig))
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe: {e}"))?;
+    let sub = session.declare_subscriber(keys::sou_all(&cli.rig)).await.map_err(|e| anyhow::anyhow!("subscribe: {e}"))?;
     let mut seen: BTreeMap<(String, String), Seen> = BTreeMap::new();
     let mut undecodable = 0u64;
     let start = Instant::now();
@@ -184,11 +181,7 @@ fn print_table(seen: &mut BTreeMap<(String, String), Seen>, undecodable: u64, ev
     for ((rig, sou), s) in seen.iter_mut() {
         let rate = s.window as f64 / every.as_secs_f64();
         s.window = 0;
-        let nodes = s
-            .last
-            .as_ref()
-            .map(|l| l.nodes.iter().map(fmt_node).collect::<Vec<_>>().join(" | "))
-            .unwrap_or_default();
+        let nodes = s.last.as_ref().map(|l| l.nodes.iter().map(fmt_node).collect::<Vec<_>>().join(" | ")).unwrap_or_default();
         out.push_str(&format!(
             "{:<10} {:<5} {:>8.1} {:>9} {:>6} {:>8} {:>8.1}  {}\n",
             rig,

@@ -114,7 +114,15 @@ impl FromStr for Dipole {
 impl Dipole {
     /// The field (µT, NWU) at `p` (metres, NWU) at time `t`; zero at the dipole itself.
     pub fn field_at(&self, p: Vector3<f64>, t: f64) -> Vector3<f64> {
-        let w = if self.t1.is_infinite() { if t >= self.t0 { 1.0 } else { 0.0 } } else { weight(self.t0, self.t1, t) };
+        let w = if self.t1.is_infinite() {
+            if t >= self.t0 {
+                1.0
+            } else {
+                0.0
+            }
+        } else {
+            weight(self.t0, self.t1, t)
+        };
         let r = p - Vector3::from(self.at);
         let d = r.norm();
         if w == 0.0 || d < 1e-3 {

@@ -275,11 +275,7 @@ impl Gauss {
         (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
     }
     fn small_rotation(&mut self, sigma_deg: f64) -> Rot {
-        from_euler_zyx(EulerZyx {
-            yaw: self.normal() * sigma_deg,
-            pitch: self.normal() * sigma_deg,
-            roll: self.normal() * sigma_deg,
-        })
+        from_euler_zyx(EulerZyx { yaw: self.normal() * sigma_deg, pitch: self.normal() * sigma_deg, roll: self.normal() * sigma_deg })
     }
 }
 
@@ -305,9 +301,9 @@ pub fn run(config: SimConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Vec<UnitR
         tracing::warn!("--count {} > {} SOUs in the body; the extra units carry body SOUs again", config.count, sous.len());
     }
     let truth: Option<Arc<Mutex<std::io::BufWriter<File>>>> = match &config.truth {
-        Some(p) => Some(Arc::new(Mutex::new(std::io::BufWriter::new(
-            File::create(p).with_context(|| format!("--truth {}", p.display()))?,
-        )))),
+        Some(p) => {
+            Some(Arc::new(Mutex::new(std::io::BufWriter::new(File::create(p).with_context(|| format!("--truth {}", p.display()))?))))
+        }
         None => None,
     };
     let start = Instant::now();
@@ -368,7 +364,10 @@ fn unit(
     let unplug_slot = config.unplug_every.mul_f64(1.0 + index as f64);
     let mut next_unplug = start + unplug_slot;
     let mut fusion: Vec<Option<FusedSensor>> = (0..2)
-        .map(|k| (config.sensor == SensorModel::Madgwick && k < nodes.len()).then(|| FusedSensor::new(config.seed ^ ((index as u64) << 8) ^ k as u64)))
+        .map(|k| {
+            (config.sensor == SensorModel::Madgwick && k < nodes.len())
+                .then(|| FusedSensor::new(config.seed ^ ((index as u64) << 8) ^ k as u64))
+        })
         .collect();
     let mut next_line = boot(&mut pty, &sou, config, &mut rep) + Duration::from_secs_f64(g.rng.gen_range(0.0..period));
     let mut calibrating = true;

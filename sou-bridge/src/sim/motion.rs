@@ -53,11 +53,9 @@ impl Motion {
                 from_euler_zyx(EulerZyx { yaw: heading, pitch: wave(3.0, 0.5, 0.0, t) * b, roll: wave(2.0, 1.0, 0.3, t) * b })
             }
             "chest" => e(wave(15.0, 0.5, 0.0, tm), wave(8.0, 0.25, 1.0, tm), wave(5.0, 0.5, 0.5, tm)),
-            "right_upper_arm" | "left_upper_arm" => e(
-                side * wave(35.0, 0.5, 0.0, tm),
-                wave(25.0, 0.3, 0.7, tm),
-                side * (-30.0 + wave(45.0, 0.4, 0.2, tm)),
-            ),
+            "right_upper_arm" | "left_upper_arm" => {
+                e(side * wave(35.0, 0.5, 0.0, tm), wave(25.0, 0.3, 0.7, tm), side * (-30.0 + wave(45.0, 0.4, 0.2, tm)))
+            }
             "right_forearm" | "left_forearm" => e(side * (45.0 + wave(40.0, 0.6, 0.0, tm)), wave(15.0, 0.4, 1.1, tm), 0.0),
             "right_thigh" | "left_thigh" => e(wave(10.0, 0.25, 0.0, tm), side * wave(30.0, 0.5, 0.0, tm), side * wave(8.0, 0.5, 1.6, tm)),
             "right_shank" | "left_shank" => e(0.0, 30.0 - 30.0 * (TAU * 0.5 * tm + side).cos(), 0.0),

@@ -280,7 +280,11 @@ mod tests {
                 // The last fresh sample is up to one magnetometer period old; rounding adds ±1 count.
                 let w_prev = crate::sim::magnet::weight(1.0, 3.0, a.t - 0.011);
                 let (lo, hi) = (w.min(w_prev) * want, w.max(w_prev) * want);
-                assert!(got >= lo.min(hi) - 2.0 * per_count && got <= lo.max(hi) + 2.0 * per_count, "t {:.3}: axis {i} {got} not in [{lo}, {hi}]", a.t);
+                assert!(
+                    got >= lo.min(hi) - 2.0 * per_count && got <= lo.max(hi) + 2.0 * per_count,
+                    "t {:.3}: axis {i} {got} not in [{lo}, {hi}]",
+                    a.t
+                );
             }
             // The other sensor wears nothing.
             assert_eq!(a.frame.sensors[0].unwrap().mag, b.frame.sensors[0].unwrap().mag);

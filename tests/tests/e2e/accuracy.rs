@@ -32,7 +32,6 @@ use mocap_wire::frame::{flags, ranges};
 use mocap_wire::{keys, SouSample, V3Frame};
 use sou_bridge::sim::v3::to_counts;
 
-
 fn trials(dir: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(dir.join("madgwick_reference.csv")).unwrap();
     let mut lines = text.lines();
@@ -56,7 +55,9 @@ struct Trial {
 }
 
 fn prepare(dir: &Path, name: &str, tmp: &Path) -> Trial {
-    let names = ["gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z", "opt_qw", "opt_qx", "opt_qy", "opt_qz", "movement"];
+    let names = [
+        "gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z", "opt_qw", "opt_qx", "opt_qy", "opt_qz", "movement",
+    ];
     let c = read_columns(dir.join(format!("{name}.csv.gz")), &names).unwrap();
     let n = c[0].len();
     let csv_path = tmp.join(format!("{name}.v3.csv"));
@@ -120,12 +121,12 @@ fn unit(j: usize, trials: &[Trial]) -> Unit {
             }
             // The unit's micros() at the reads, in a 16 MHz AVR's 4 µs steps.
             let unit_us = ((k as f64 * BROAD_PERIOD_US * ratio) as u64 as u32) & !3;
-            V3Frame { sou: sou.clone(), seq: k as u32, t_us: unit0.wrapping_add(unit_us), flags: fl, ranges: ranges::FULL, sensors }.to_wire()
+            V3Frame { sou: sou.clone(), seq: k as u32, t_us: unit0.wrapping_add(unit_us), flags: fl, ranges: ranges::FULL, sensors }
+                .to_wire()
         })
         .collect();
     Unit { sou, ratio, trials: ids, wire }
 }
-
 
 fn enu(q: [f64; 4]) -> [f64; 4] {
     Quat::from(q).nwu_to_enu().to_array()
@@ -147,7 +148,16 @@ async fn regression_issue12_broad_as_v3_frames_through_the_bridge_equals_fuse_vq
     // Three at a time: reading, quantizing and fusing a trial is a few seconds of one core.
     let trials: Vec<Trial> = names
         .chunks(3)
-        .flat_map(|c| std::thread::scope(|s| c.iter().map(|n| s.spawn(|| prepare(&broad, n, d))).collect::<Vec<_>>().into_iter().map(|h| h.join().unwrap()).collect::<Vec<_>>()))
+        .flat_map(|c| {
+            std::thread::scope(|s| {
+                c.iter()
+                    .map(|n| s.spawn(|| prepare(&broad, n, d)))
+                    .collect::<Vec<_>>()
+                    .into_iter()
+                    .map(|h| h.join().unwrap())
+                    .collect::<Vec<_>>()
+            })
+        })
         .collect();
     let units: Vec<Unit> = (0..trials.len().div_ceil(2)).map(|j| unit(j, &trials)).collect();
     println!("quantized and fused 15 trials in {:.1} s", t_prep.elapsed().as_secs_f64());
@@ -183,7 +193,8 @@ async fn regression_issue12_broad_as_v3_frames_through_the_bridge_equals_fuse_vq
             let mut due_min: Option<Instant> = None;
             for (i, f) in frames.iter().enumerate() {
                 while next[i] < f.len() {
-                    let due = start + Duration::from_micros(i as u64 * 400) + Duration::from_secs_f64(next[i] as f64 * BROAD_PERIOD_US * 1e-6);
+                    let due =
+                        start + Duration::from_micros(i as u64 * 400) + Duration::from_secs_f64(next[i] as f64 * BROAD_PERIOD_US * 1e-6);
                     let now = Instant::now();
                     if due > now {
                         due_min = Some(due_min.map_or(due, |m: Instant| m.min(due)));
@@ -262,9 +273,14 @@ async fn regression_issue12_broad_as_v3_frames_through_the_bridge_equals_fuse_vq
                 continue;
             }
             let t = &trials[ti];
-            let fused: Vec<Option<[f64; 4]>> = (0..t.counts.len()).map(|k| by_frame[k].as_ref().and_then(|s| s.nodes[slot].as_ref()?.wxyz())).collect();
+            let fused: Vec<Option<[f64; 4]>> =
+                (0..t.counts.len()).map(|k| by_frame[k].as_ref().and_then(|s| s.nodes[slot].as_ref()?.wxyz())).collect();
             let published = fused.iter().filter(|q| q.is_some()).count();
-            let diffs: Vec<f64> = fused.iter().zip(&t.reference).filter_map(|(b, r)| b.map(|b| Quat::from(b).angle_to(Quat::from(*r)).to_degrees())).collect();
+            let diffs: Vec<f64> = fused
+                .iter()
+                .zip(&t.reference)
+                .filter_map(|(b, r)| b.map(|b| Quat::from(b).angle_to(Quat::from(*r)).to_degrees()))
+                .collect();
             let mean = diffs.iter().sum::<f64>() / diffs.len().max(1) as f64;
             let max = diffs.iter().copied().fold(0.0, f64::max);
             // A frame without an orientation takes the reference's value, so it never helps.
@@ -338,7 +354,8 @@ fn joint_errors(out_csv: &Path, t0_ms: f64, start_us: u64, from_s: f64, to_s: f6
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     let col = |n: &str| header.iter().position(|h| *h == n).unwrap_or_else(|| panic!("no column {n} in {header:?}"));
     let (ct, cn, cp, cq) = (col("t_ms"), col("node"), col("parent"), col("qw"));
-    let mut e = JointErrors { rotation: Vec::new(), magnitude: Vec::new(), per_node: Default::default(), per_node_values: Default::default() };
+    let mut e =
+        JointErrors { rotation: Vec::new(), magnitude: Vec::new(), per_node: Default::default(), per_node_values: Default::default() };
     for l in lines {
         let f: Vec<&str> = l.split(',').collect();
         if f[cp].is_empty() {
@@ -381,7 +398,11 @@ async fn chain(format: &str, seconds: u32, d: &Path, session: &zenoh::Session, l
     let status = keys::recorder_status(&rig, "rec");
     eventually(Duration::from_secs(30), || query_json(session, &status, None)).await.expect("recorder status");
     let secs = seconds.to_string();
-    let mut sim = Proc::start("sou-sim", &["--count", "6", "--format", format, "--dir", dir.to_str().unwrap(), "--duration", &secs, "--boot", "0.1"], d);
+    let mut sim = Proc::start(
+        "sou-sim",
+        &["--count", "6", "--format", format, "--dir", dir.to_str().unwrap(), "--duration", &secs, "--boot", "0.1"],
+        d,
+    );
     let (ok, report) = sim.wait_output(Duration::from_secs(seconds as u64 + 30));
     assert!(ok, "sou-sim {format}: {}", sim.stderr_text());
     let report: serde_json::Value = serde_json::from_str(report.trim()).unwrap();
@@ -394,7 +415,11 @@ async fn chain(format: &str, seconds: u32, d: &Path, session: &zenoh::Session, l
     let take = out.join("take");
     let processed = d.join(format!("{format}.csv"));
     // T-pose: motion time 0–3 s; the session's time 0 is its first sample (≈ 0.1 s after the sim's start).
-    let mut p = Proc::start("mocap-process", &["run", take.to_str().unwrap(), "-o", processed.to_str().unwrap(), "--tpose", "1:2.5", "--rate", "60"], d);
+    let mut p = Proc::start(
+        "mocap-process",
+        &["run", take.to_str().unwrap(), "-o", processed.to_str().unwrap(), "--tpose", "1:2.5", "--rate", "60"],
+        d,
+    );
     let (ok, _) = p.wait_output(Duration::from_secs(120));
     assert!(ok, "mocap-process run ({format}): {}", p.stderr_text());
     let start_us = report[0]["start_us"].as_u64().unwrap();
@@ -443,7 +468,14 @@ async fn regression_issue12_joint_angles_from_v3_units_and_from_v1_madgwick_unit
 
 /// sou-sim (6 v3 units, `extra` arguments) → sou-bridge → mocap-record: the recorded session
 /// directory, the sim's report and `run`'s time 0 (ms) of the recorded session.
-async fn record_v3(tag: &str, seconds: u32, extra: &[&str], d: &Path, session: &zenoh::Session, loc: &str) -> (std::path::PathBuf, serde_json::Value) {
+async fn record_v3(
+    tag: &str,
+    seconds: u32,
+    extra: &[&str],
+    d: &Path,
+    session: &zenoh::Session,
+    loc: &str,
+) -> (std::path::PathBuf, serde_json::Value) {
     let rig = format!("acc{tag}");
     let z = ["--connect", loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
     let dir = d.join(format!("sim-{tag}"));
@@ -486,7 +518,11 @@ fn fuse_to(take: &Path, out: &Path, args: &[&str], d: &Path) {
 /// `mocap-process run --tpose 1:2.5 --rate 60` on a session; its joint errors from `from_s`.
 fn run_errors(take: &Path, name: &str, start_us: u64, from_s: f64, to_s: f64, d: &Path) -> JointErrors {
     let processed = d.join(format!("{name}.csv"));
-    let mut p = Proc::start("mocap-process", &["run", take.to_str().unwrap(), "-o", processed.to_str().unwrap(), "--tpose", "1:2.5", "--rate", "60"], d);
+    let mut p = Proc::start(
+        "mocap-process",
+        &["run", take.to_str().unwrap(), "-o", processed.to_str().unwrap(), "--tpose", "1:2.5", "--rate", "60"],
+        d,
+    );
     let (ok, _) = p.wait_output(Duration::from_secs(300));
     assert!(ok, "mocap-process run ({name}): {}", p.stderr_text());
     let t0 = first_clean_ms(&take.join("raw.csv"));

@@ -7,9 +7,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use mocap_tests::{workspace, bin, collect, eventually, loopback_session, query_json, Proc};
+use mocap_tests::{bin, collect, eventually, loopback_session, query_json, workspace, Proc};
 use mocap_wire::{keys, PoseFrame};
-
 
 /// A Python that imports bpy and zenoh: $MOCAP_BPY_PYTHON, else <workspace>/.venv-bpy/bin/python.
 fn bpy_python() -> Option<PathBuf> {
@@ -38,9 +37,10 @@ async fn addon_follows_a_live_stream_processor() {
     // The demo rig and the add-on, as a user would get them.
     let rig_dir = d.join("rig");
     assert!(Command::new(bin("mocap-export")).args(["demo-rig", "-o", rig_dir.to_str().unwrap()]).status().unwrap().success());
-    let o = sandboxed(Command::new("timeout").arg("300").arg(&py).arg("make_demo_rig.py").arg("demo_rig.blend").current_dir(&rig_dir), &home)
-        .output()
-        .unwrap();
+    let o =
+        sandboxed(Command::new("timeout").arg("300").arg(&py).arg("make_demo_rig.py").arg("demo_rig.blend").current_dir(&rig_dir), &home)
+            .output()
+            .unwrap();
     assert!(o.status.success(), "demo rig: {}", String::from_utf8_lossy(&o.stderr));
     let zip = d.join("mocap_live.zip");
     assert!(Command::new(bin("mocap-export")).args(["addon-zip", "-o", zip.to_str().unwrap()]).status().unwrap().success());
@@ -85,9 +85,11 @@ async fn addon_follows_a_live_stream_processor() {
     .await
     .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let line = stdout.lines().rev().find(|l| l.starts_with('{')).unwrap_or_else(|| {
-        panic!("add-on script printed no result:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr))
-    });
+    let line = stdout
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .unwrap_or_else(|| panic!("add-on script printed no result:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr)));
     let r: serde_json::Value = serde_json::from_str(line).unwrap();
     println!("add-on live: {r}");
     assert!(out.status.success(), "add-on check failed: {r}\n{}", String::from_utf8_lossy(&out.stderr));

@@ -38,10 +38,7 @@ fn v1_text(s: &SouSample) -> String {
 }
 
 fn bridge_args<'a>(rig: &'a str, port: &'a str, log: &'a str, connect: &'a str) -> Vec<&'a str> {
-    vec![
-        "--rig", rig, "--port", port, "--log", log, "--connect", connect, "--no-multicast-scouting",
-        "--rescan", "0.2", "--silence", "1",
-    ]
+    vec!["--rig", rig, "--port", port, "--log", log, "--connect", connect, "--no-multicast-scouting", "--rescan", "0.2", "--silence", "1"]
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -64,8 +61,24 @@ async fn six_sous_reach_a_subscriber_and_survive_an_unplug() {
     let mut sim = Proc::start(
         "sou-sim",
         &[
-            "--count", "6", "--dir", d.to_str().unwrap(), "--rate", "26", "--duration", "11", "--faults", "unplug",
-            "--unplug-every", "4", "--unplug-for", "1.5", "--truth", truth.to_str().unwrap(), "--boot", "0.2",
+            "--count",
+            "6",
+            "--dir",
+            d.to_str().unwrap(),
+            "--rate",
+            "26",
+            "--duration",
+            "11",
+            "--faults",
+            "unplug",
+            "--unplug-every",
+            "4",
+            "--unplug-for",
+            "1.5",
+            "--truth",
+            truth.to_str().unwrap(),
+            "--boot",
+            "0.2",
         ],
         d,
     );
@@ -125,12 +138,7 @@ async fn six_sous_reach_a_subscriber_and_survive_an_unplug() {
             assert!(it.any(|s| s == t), "{sou}: published a line the unit never sent (or out of order): {t}");
         }
         let allowed = if unplugged.contains(sou) { 3 } else { 0 };
-        assert!(
-            sent.len() - texts.len() <= allowed,
-            "{sou}: sent {} lines, bridge published {}",
-            sent.len(),
-            texts.len()
-        );
+        assert!(sent.len() - texts.len() <= allowed, "{sou}: sent {} lines, bridge published {}", sent.len(), texts.len());
         // The rate is the simulator's ~26 lines/s.
         let span = (samples.last().unwrap().t_us - samples[0].t_us) as f64 / 1e6;
         let rate = samples.len() as f64 / span;
@@ -198,8 +206,8 @@ async fn garbage_is_counted_exactly_and_never_published() {
     push(b"N7,nan,2,3,4,5,6\n"); // bad_number
     push(b"N7,inf,2,3,4,5,6\n"); // bad_number
     push(b"N7,361,2,3,4,5,6\n"); // out_of_range
-    // not_text (no 0x00 here: the bridge splits the stream at 0x00 before LF, wire.md v3 framing,
-    // so "N7,1,2,3\xff\x00,4,5,6" would be two chunks: not_text and field_count)
+                                 // not_text (no 0x00 here: the bridge splits the stream at 0x00 before LF, wire.md v3 framing,
+                                 // so "N7,1,2,3\xff\x00,4,5,6" would be two chunks: not_text and field_count)
     push(b"N7,1,2,3\xff\x01,4,5,6\n");
     push(b"N8,1,2,3,4,5,6\n"); // sou_id_changed
     push(b"\n"); // empty
@@ -337,7 +345,8 @@ async fn the_streams_speak_zenoh_ext_advanced_publisher_protocol() {
     let glob = format!("{}/ttySOU*", d.display());
     let log = d.join("bridge.log");
     let bridge = Proc::start("sou-bridge", &bridge_args(rig, &glob, log.to_str().unwrap(), &loc), d);
-    let sim = Proc::start("sou-sim", &["--count", "2", "--dir", d.to_str().unwrap(), "--rate", "50", "--duration", "14", "--boot", "0.2"], d);
+    let sim =
+        Proc::start("sou-sim", &["--count", "2", "--dir", d.to_str().unwrap(), "--rate", "50", "--duration", "14", "--boot", "0.2"], d);
     let seen = eventually(Duration::from_secs(20), || async { (live.lock().unwrap().len() >= 150).then_some(()) }).await;
     assert!(seen.is_some(), "fewer than 150 samples of {key} within 20 s; bridge:\n{}", bridge.stderr_text());
 
@@ -430,13 +439,29 @@ async fn the_streams_speak_zenoh_ext_advanced_publisher_protocol() {
         .expect("an AdvancedSubscriber");
     let missed = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let m = missed.clone();
-    let _miss = sub.sample_miss_listener().callback(move |x| { m.fetch_add(u64::from(x.nb()), std::sync::atomic::Ordering::Relaxed); }).await.unwrap();
+    let _miss = sub
+        .sample_miss_listener()
+        .callback(move |x| {
+            m.fetch_add(u64::from(x.nb()), std::sync::atomic::Ordering::Relaxed);
+        })
+        .await
+        .unwrap();
     tokio::time::sleep(Duration::from_secs(3)).await;
     let late = late.lock().unwrap().clone();
-    println!("advanced-publisher protocol on {key}: {} live, {} heartbeats, late joiner from seq {joined_at}: {} samples {:?}..{:?}", snapshot.len(), beats_now.len(), late.len(), late.first(), late.last());
+    println!(
+        "advanced-publisher protocol on {key}: {} live, {} heartbeats, late joiner from seq {joined_at}: {} samples {:?}..{:?}",
+        snapshot.len(),
+        beats_now.len(),
+        late.len(),
+        late.first(),
+        late.last()
+    );
     assert!(late.len() > 40 + 50, "the late joiner got {} samples in 3 s at 50 Hz with a history of 40", late.len());
     let first = late[0];
-    assert!(first + 40 > joined_at && first + 40 <= joined_at + 10, "the late joiner's history began at seq {first}; it joined at {joined_at} and asked for 40");
+    assert!(
+        first + 40 > joined_at && first + 40 <= joined_at + 10,
+        "the late joiner's history began at seq {first}; it joined at {joined_at} and asked for 40"
+    );
     let breaks: Vec<(u64, u64)> = late.windows(2).filter(|w| w[1] != w[0] + 1).map(|w| (w[0], w[1])).take(5).collect();
     assert!(breaks.is_empty(), "the late joiner's stream has breaks {breaks:?}");
     assert_eq!(missed.load(std::sync::atomic::Ordering::Relaxed), 0, "misses reported to the late joiner");

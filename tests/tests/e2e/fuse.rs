@@ -123,8 +123,23 @@ async fn regression_issue12_raw_session_refused_and_magnetometer_calibration_pro
     let ports: Vec<String> = ["ttyN3", "ttyN4"].iter().map(|p| format!("{}@500000", d.join(p).display())).collect();
     let _bridge = Proc::start(
         "sou-bridge",
-        &["--rig", rig, "--port", &ports[0], "--port", &ports[1], "--calibration", cal.to_str().unwrap(), "--connect", &loc,
-          "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting", "--rescan", "0.2"],
+        &[
+            "--rig",
+            rig,
+            "--port",
+            &ports[0],
+            "--port",
+            &ports[1],
+            "--calibration",
+            cal.to_str().unwrap(),
+            "--connect",
+            &loc,
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--no-multicast-scouting",
+            "--rescan",
+            "0.2",
+        ],
         d,
     );
     let z = ["--connect", loc.as_str(), "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
@@ -201,7 +216,10 @@ async fn regression_issue12_raw_session_refused_and_magnetometer_calibration_pro
                 }
             }
         }
-        let line = format!("{sou}: fuse --filter vqf vs the bridge's live VQF over {n} node samples: worst {worst:.4}°, mean {:.5}°\n", sum / n.max(1) as f64);
+        let line = format!(
+            "{sou}: fuse --filter vqf vs the bridge's live VQF over {n} node samples: worst {worst:.4}°, mean {:.5}°\n",
+            sum / n.max(1) as f64
+        );
         report.push_str(&line);
         // The only difference is the clock rate (the bridge's live estimate against the offline fit),
         // which depends on the arrival jitter: worst 0.008° on a quiet machine, 0.021° under CI's load,
@@ -219,7 +237,9 @@ async fn regression_issue12_raw_session_refused_and_magnetometer_calibration_pro
         let (live_e, _) = vs_truth(&live, "N3", &f3, sensor, 10.0);
         let (on_e, _) = vs_truth(&again, "N3", &f3, sensor, 10.0);
         let (off_e, n) = vs_truth(&off, "N3", &f3, sensor, 10.0);
-        let line = format!("N3_{sensor} vs truth after 10 s ({n} samples): bridge {live_e:.3}°, fuse vqf {on_e:.3}°, fuse vqf-offline {off_e:.3}°\n");
+        let line = format!(
+            "N3_{sensor} vs truth after 10 s ({n} samples): bridge {live_e:.3}°, fuse vqf {on_e:.3}°, fuse vqf-offline {off_e:.3}°\n"
+        );
         report.push_str(&line);
         assert!(on_e < 1.0 && off_e <= on_e + 0.05, "{line}");
     }
@@ -267,7 +287,8 @@ async fn regression_issue12_raw_session_refused_and_magnetometer_calibration_pro
     }
     // Zenoh may still be routing to the new peer: ask again until the bridge answers.
     let reload = eventually(Duration::from_secs(30), || async {
-        let mut w = Proc::start("sou-watch", &["--rig", rig, "--control", "calibration reload", "--connect", &loc, "--no-multicast-scouting"], d);
+        let mut w =
+            Proc::start("sou-watch", &["--rig", rig, "--control", "calibration reload", "--connect", &loc, "--no-multicast-scouting"], d);
         let (ok, reply) = w.wait_output(Duration::from_secs(30));
         let answer: Option<serde_json::Value> =
             reply.find('{').and_then(|i| serde_json::Deserializer::from_str(&reply[i..]).into_iter().next()).and_then(Result::ok);

@@ -173,7 +173,8 @@ fn live_chain_starts_reports_and_stops_after_its_time() {
     let dir = tempfile::tempdir().unwrap();
     let logs = dir.path().join("logs");
     let err = dir.path().join("live.stderr");
-    let l = Launch::start("live.sh", &["--sim", "3", "--local", "--seconds", "6", "--rig", "ltest1", "--logs", logs.to_str().unwrap()], &err);
+    let l =
+        Launch::start("live.sh", &["--sim", "3", "--local", "--seconds", "6", "--rig", "ltest1", "--logs", logs.to_str().unwrap()], &err);
     let (code, lines) = l.finish(Duration::from_secs(120));
     assert_eq!(code, Some(0), "live.sh failed; stdout:\n{}\nstderr:\n{}", lines.join("\n"), stderr_of(&err));
     for n in ["sou-bridge", "smooth", "tpose", "studio"] {
@@ -255,16 +256,43 @@ fn two_rigs_record_side_by_side_then_offline_exports() {
     let (err_a, err_b) = (d.join("a.stderr"), d.join("b.stderr"));
     let mut a = Launch::start(
         "record.sh",
-        &["--sim", "6", "--local", "--seconds", "18", "--rig", "rigA", "--session", "a1",
-          "--out", d.join("sessA").to_str().unwrap(), "--logs", d.join("logsA").to_str().unwrap()],
+        &[
+            "--sim",
+            "6",
+            "--local",
+            "--seconds",
+            "18",
+            "--rig",
+            "rigA",
+            "--session",
+            "a1",
+            "--out",
+            d.join("sessA").to_str().unwrap(),
+            "--logs",
+            d.join("logsA").to_str().unwrap(),
+        ],
         &err_a,
     );
     assert!(a.wait_line("launch: ready", Duration::from_secs(60)), "rig A never ready:\n{}\n{}", a.seen.join("\n"), stderr_of(&err_a));
     let ep = a.seen.iter().find_map(|l| l.strip_prefix("launch: zenoh ")).expect("rig A's endpoint").to_string();
     let b = Launch::start(
         "record.sh",
-        &["--sim", "3", "--join", &ep, "--seconds", "6", "--rig", "rigB", "--session", "b1",
-          "--out", d.join("sessB").to_str().unwrap(), "--logs", d.join("logsB").to_str().unwrap()],
+        &[
+            "--sim",
+            "3",
+            "--join",
+            &ep,
+            "--seconds",
+            "6",
+            "--rig",
+            "rigB",
+            "--session",
+            "b1",
+            "--out",
+            d.join("sessB").to_str().unwrap(),
+            "--logs",
+            d.join("logsB").to_str().unwrap(),
+        ],
         &err_b,
     );
     let (code_b, lines_b) = b.finish(Duration::from_secs(120));
@@ -327,8 +355,22 @@ fn record_sh_on_the_secure_profile_commands_as_the_operator() {
     let err = d.join("sec.stderr");
     let l = Launch::start(
         "record.sh",
-        &["--sim", "2", "--secure", certs.to_str().unwrap(), "--seconds", "6", "--rig", "secrig", "--session", "s1",
-          "--out", d.join("sess").to_str().unwrap(), "--logs", d.join("logs").to_str().unwrap()],
+        &[
+            "--sim",
+            "2",
+            "--secure",
+            certs.to_str().unwrap(),
+            "--seconds",
+            "6",
+            "--rig",
+            "secrig",
+            "--session",
+            "s1",
+            "--out",
+            d.join("sess").to_str().unwrap(),
+            "--logs",
+            d.join("logs").to_str().unwrap(),
+        ],
         &err,
     );
     let (code, lines) = l.finish(Duration::from_secs(120));
@@ -343,9 +385,17 @@ fn record_sh_on_the_secure_profile_commands_as_the_operator() {
     // The commands really went out as the operator: the script's ctl lines name its config.
     let ctl = std::fs::read_to_string(d.join("logs/ctl-stop.json")).unwrap();
     assert!(ctl.contains("\"ok\": true"), "{ctl}");
-    assert!(lines.iter().any(|l| l.contains("operator.json5")), "the printed remote-control commands do not use the operator identity: {lines:?}");
+    assert!(
+        lines.iter().any(|l| l.contains("operator.json5")),
+        "the printed remote-control commands do not use the operator identity: {lines:?}"
+    );
     // Bad --secure use is refused with a message.
-    let o = Command::new("bash").arg(script("record.sh")).args(["--secure", d.join("nope").to_str().unwrap(), "--sim", "1"]).env("MOCAP_BIN", bin("sou-bridge").parent().unwrap()).output().unwrap();
+    let o = Command::new("bash")
+        .arg(script("record.sh"))
+        .args(["--secure", d.join("nope").to_str().unwrap(), "--sim", "1"])
+        .env("MOCAP_BIN", bin("sou-bridge").parent().unwrap())
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("make-certs.sh"), "{}", String::from_utf8_lossy(&o.stderr));
 }
@@ -366,11 +416,28 @@ fn live_sh_on_the_secure_profile_runs_each_node_as_its_identity() {
     let err = d.join("live.stderr");
     let mut l = Launch::start(
         "live.sh",
-        &["--sim", "6", "--secure", certs.to_str().unwrap(), "--seconds", "12", "--rig", "seclive", "--studio", "127.0.0.1:0",
-          "--logs", d.join("logs").to_str().unwrap()],
+        &[
+            "--sim",
+            "6",
+            "--secure",
+            certs.to_str().unwrap(),
+            "--seconds",
+            "12",
+            "--rig",
+            "seclive",
+            "--studio",
+            "127.0.0.1:0",
+            "--logs",
+            d.join("logs").to_str().unwrap(),
+        ],
         &err,
     );
-    assert!(l.wait_line("launch: ready", Duration::from_secs(90)), "live.sh --secure never ready:\n{}\n{}", l.seen.join("\n"), stderr_of(&err));
+    assert!(
+        l.wait_line("launch: ready", Duration::from_secs(90)),
+        "live.sh --secure never ready:\n{}\n{}",
+        l.seen.join("\n"),
+        stderr_of(&err)
+    );
     // A reader (blender's identity) receives T-pose frames on the rig's pose key.
     let rt = tokio::runtime::Runtime::new().unwrap();
     let frames = rt.block_on(async {

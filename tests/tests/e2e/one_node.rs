@@ -131,7 +131,8 @@ async fn a_second_recorder_of_one_name_is_refused_and_ctl_refuses_two_replies() 
     let control = keys::recorder_control(rig, "rec");
     let events = token_events(&session, &control).await;
     let run = |out: &str, name: &'static str| -> Vec<String> {
-        let mut v: Vec<String> = ["run", "--out", &d.join(out).to_string_lossy(), "--rig", rig, "--recorder", name].iter().map(|s| s.to_string()).collect();
+        let mut v: Vec<String> =
+            ["run", "--out", &d.join(out).to_string_lossy(), "--rig", rig, "--recorder", name].iter().map(|s| s.to_string()).collect();
         v.extend(z.iter().map(|s| s.to_string()));
         v
     };
@@ -159,7 +160,11 @@ async fn a_second_recorder_of_one_name_is_refused_and_ctl_refuses_two_replies() 
     // `mocap-record ctl` against two answering nodes: a hostile queryable on the exact control key.
     let hostile = hostile(&loc, &control, r#"{"ok":true,"recorder":"rec","recording":false,"hostile":true}"#).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let mut ctl = Proc::start("mocap-record", &["ctl", "--rig", rig, "--recorder", "rec", "status", "--mode", "client", "--connect", &loc, "--no-multicast-scouting"], d);
+    let mut ctl = Proc::start(
+        "mocap-record",
+        &["ctl", "--rig", rig, "--recorder", "rec", "status", "--mode", "client", "--connect", &loc, "--no-multicast-scouting"],
+        d,
+    );
     let status = exits_by_itself(&mut ctl, Duration::from_secs(30)).expect("ctl did not finish");
     let err = ctl.stderr_text();
     assert!(!status.success(), "ctl took one of two replies as the answer; stderr:\n{err}");
@@ -168,13 +173,18 @@ async fn a_second_recorder_of_one_name_is_refused_and_ctl_refuses_two_replies() 
         "ctl's error must say two nodes answer the key; stderr:\n{err}"
     );
     // ctl --recorder '*' reaches the key by name too, and refuses the same way.
-    let mut all = Proc::start("mocap-record", &["ctl", "--rig", rig, "status", "--mode", "client", "--connect", &loc, "--no-multicast-scouting"], d);
+    let mut all =
+        Proc::start("mocap-record", &["ctl", "--rig", rig, "status", "--mode", "client", "--connect", &loc, "--no-multicast-scouting"], d);
     let status = exits_by_itself(&mut all, Duration::from_secs(30)).expect("ctl '*' did not finish");
     assert!(!status.success() && all.stderr_text().contains(&format!("two nodes answer {control}")), "ctl '*': {}", all.stderr_text());
     // With the hostile node gone, the same ctl works (so the refusal above was about the double).
     drop(hostile);
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let mut ctl = Proc::start("mocap-record", &["ctl", "--rig", rig, "--recorder", "rec", "status", "--mode", "client", "--connect", &loc, "--no-multicast-scouting"], d);
+    let mut ctl = Proc::start(
+        "mocap-record",
+        &["ctl", "--rig", rig, "--recorder", "rec", "status", "--mode", "client", "--connect", &loc, "--no-multicast-scouting"],
+        d,
+    );
     let (ok_ctl, out) = ctl.wait_output(Duration::from_secs(30));
     assert!(ok_ctl && out.contains("\"recorder\": \"rec\""), "ctl with one node: {out}\n{}", ctl.stderr_text());
 
@@ -266,8 +276,22 @@ async fn a_second_stream_processor_of_one_name_is_refused() {
     let prefix = format!("mocap/{rig}/smooth");
     let control = keys::processor_control(&prefix, "smooth");
     let events = token_events(&session, &control).await;
-    let args = ["stream", "--rig", rig, "--output", &prefix, "--name", "smooth", "--rate", "50",
-                "--connect", &loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
+    let args = [
+        "stream",
+        "--rig",
+        rig,
+        "--output",
+        &prefix,
+        "--name",
+        "smooth",
+        "--rate",
+        "50",
+        "--connect",
+        &loc,
+        "--listen",
+        "tcp/127.0.0.1:0",
+        "--no-multicast-scouting",
+    ];
     let first = Proc::start("mocap-process", &args, d);
     eventually(Duration::from_secs(20), || query_json(&session, &control, Some("status")))
         .await
@@ -277,8 +301,22 @@ async fn a_second_stream_processor_of_one_name_is_refused() {
     assert_eq!(replies.len(), 1, "{control} must be answered by one processor");
     // The same name under another prefix is another key.
     let other_prefix = format!("mocap/{rig}/other");
-    let other_args = ["stream", "--rig", rig, "--output", &other_prefix, "--name", "smooth", "--rate", "50",
-                      "--connect", &loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
+    let other_args = [
+        "stream",
+        "--rig",
+        rig,
+        "--output",
+        &other_prefix,
+        "--name",
+        "smooth",
+        "--rate",
+        "50",
+        "--connect",
+        &loc,
+        "--listen",
+        "tcp/127.0.0.1:0",
+        "--no-multicast-scouting",
+    ];
     let other = Proc::start("mocap-process", &other_args, d);
     let ok = keys::processor_control(&other_prefix, "smooth");
     eventually(Duration::from_secs(20), || query_json(&session, &ok, Some("status")))

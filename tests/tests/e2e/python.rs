@@ -13,9 +13,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use mocap_tests::{workspace, bin, collect, eventually, loopback_session, query_json, Proc};
+use mocap_tests::{bin, collect, eventually, loopback_session, query_json, workspace, Proc};
 use mocap_wire::{decode, keys, JointSample, PoseFrame, RawSample, SouSample};
-
 
 /// `$MOCAP_PY_PYTHON` if it imports everything the tests use.
 fn py() -> Option<PathBuf> {
@@ -94,7 +93,13 @@ fn verdict(ty: &str, b: &[u8]) -> (Option<&'static str>, serde_json::Value) {
 fn python_decoders_agree_with_rust_on_golden_and_mutated_payloads() {
     let py = need_py!("python_decoders_agree_with_rust_on_golden_and_mutated_payloads");
     let golden = std::fs::read_to_string(workspace().join("docs/golden/payloads.txt")).unwrap();
-    let types = [("v1_euler", "SouSample"), ("v2_quat_missing_node0", "SouSample"), ("pose_frame", "PoseFrame"), ("joint_sample", "JointSample"), ("raw_sample", "RawSample")];
+    let types = [
+        ("v1_euler", "SouSample"),
+        ("v2_quat_missing_node0", "SouSample"),
+        ("pose_frame", "PoseFrame"),
+        ("joint_sample", "JointSample"),
+        ("raw_sample", "RawSample"),
+    ];
     let mut rng = Lcg(14);
     let dir = tempfile::tempdir().unwrap();
     let corpus = dir.path().join("corpus.jsonl");
@@ -173,7 +178,8 @@ async fn python_reads_a_recorded_session_and_the_exports() {
     let mut a = vec!["--rig", rig, "--port", &glob, "--rescan", "0.2"];
     a.extend_from_slice(&z);
     let _bridge = Proc::start("sou-bridge", &a, d);
-    let _sim = Proc::start("sou-sim", &["--count", "6", "--dir", d.to_str().unwrap(), "--format", "v2", "--duration", "60", "--boot", "0.1"], d);
+    let _sim =
+        Proc::start("sou-sim", &["--count", "6", "--dir", d.to_str().unwrap(), "--format", "v2", "--duration", "60", "--boot", "0.1"], d);
     let up = eventually(Duration::from_secs(20), || async {
         let s = query_json(&session, &keys::bridge_status(rig), None).await?;
         (s["sous"].as_array()?.len() == 6).then_some(())
@@ -225,7 +231,8 @@ async fn python_reads_a_raw_mode_session() {
     let mut a = vec!["--rig", rig, "--port", &glob, "--rescan", "0.2"];
     a.extend_from_slice(&z);
     let _bridge = Proc::start("sou-bridge", &a, d);
-    let _sim = Proc::start("sou-sim", &["--count", "2", "--dir", d.to_str().unwrap(), "--format", "v3", "--duration", "60", "--boot", "0.1"], d);
+    let _sim =
+        Proc::start("sou-sim", &["--count", "2", "--dir", d.to_str().unwrap(), "--format", "v3", "--duration", "60", "--boot", "0.1"], d);
     let up = eventually(Duration::from_secs(20), || async {
         let s = query_json(&session, &keys::bridge_status(rig), None).await?;
         (s["sous"].as_array()?.len() == 2).then_some(())
@@ -269,11 +276,7 @@ async fn python_follows_a_running_bridge() {
     assert!(up.is_some(), "no pose frames");
     let out = d.join("py-out");
     std::fs::create_dir_all(&out).unwrap();
-    let env = [
-        ("MOCAP_TEST_CONNECT", loc.clone()),
-        ("MOCAP_TEST_RIG", rig.to_string()),
-        ("MOCAP_TEST_OUT", out.display().to_string()),
-    ];
+    let env = [("MOCAP_TEST_CONNECT", loc.clone()), ("MOCAP_TEST_RIG", rig.to_string()), ("MOCAP_TEST_OUT", out.display().to_string())];
     let py2 = py.clone();
     tokio::task::spawn_blocking(move || pytest(&py2, &["test_live.py"], &env)).await.unwrap();
     tokio::time::sleep(Duration::from_millis(300)).await;

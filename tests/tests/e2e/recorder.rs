@@ -50,9 +50,11 @@ pub(crate) fn assert_lossless(session: &Path, log: &Path) {
     let meta = session_json(session);
     // The bridge flushes its log every 0.5 s: wait until it covers the session.
     let need = |l: &BTreeMap<String, Vec<String>>| {
-        meta["streams"].as_array().unwrap().iter().all(|s| {
-            l.get(s["sou"].as_str().unwrap()).map(|v| v.len() as u64).unwrap_or(0) > s["last_seq"].as_u64().unwrap()
-        })
+        meta["streams"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|s| l.get(s["sou"].as_str().unwrap()).map(|v| v.len() as u64).unwrap_or(0) > s["last_seq"].as_u64().unwrap())
     };
     let mut logged = bridge_log(log);
     for _ in 0..60 {
@@ -74,7 +76,13 @@ pub(crate) fn assert_lossless(session: &Path, log: &Path) {
         got.sort_by_key(|r| r.split(',').next().unwrap().parse::<u64>().unwrap());
         let mut want_sorted = want.clone();
         want_sorted.sort_by_key(|r| r.split(',').next().unwrap().parse::<u64>().unwrap());
-        assert_eq!(got.len(), want.len(), "{sou}: session has {} rows, the bridge logged {} in seq {first}..={last}", got.len(), want.len());
+        assert_eq!(
+            got.len(),
+            want.len(),
+            "{sou}: session has {} rows, the bridge logged {} in seq {first}..={last}",
+            got.len(),
+            want.len()
+        );
         assert_eq!(got, want_sorted, "{sou}: rows differ from the bridge's log");
     }
 }
@@ -90,8 +98,21 @@ async fn late_start_remote_control_two_recorders_kill9_and_repair() {
     let glob = format!("{}/ttySOU*", d.display());
     let _bridge = Proc::start(
         "sou-bridge",
-        &["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--connect", &loc, "--listen", "tcp/127.0.0.1:0",
-          "--no-multicast-scouting", "--rescan", "0.2"],
+        &[
+            "--rig",
+            rig,
+            "--port",
+            &glob,
+            "--log",
+            log.to_str().unwrap(),
+            "--connect",
+            &loc,
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--no-multicast-scouting",
+            "--rescan",
+            "0.2",
+        ],
         d,
     );
     let status_key = keys::bridge_status(rig);
@@ -163,11 +184,15 @@ async fn late_start_remote_control_two_recorders_kill9_and_repair() {
     assert_eq!(meta["sous"], serde_json::json!(["N0", "N1", "N2"]));
     for s in meta["streams"].as_array().unwrap() {
         let sou = s["sou"].as_str().unwrap();
-        let next = |st: &serde_json::Value| {
-            st["sous"].as_array().unwrap().iter().find(|x| x["sou"] == sou).unwrap()["next_seq"].as_u64().unwrap()
-        };
+        let next =
+            |st: &serde_json::Value| st["sous"].as_array().unwrap().iter().find(|x| x["sou"] == sou).unwrap()["next_seq"].as_u64().unwrap();
         let first = s["first_seq"].as_u64().unwrap();
-        assert!(next(&before) <= first && first <= next(&after), "{sou}: session starts at {first}, asked between {} and {}", next(&before), next(&after));
+        assert!(
+            next(&before) <= first && first <= next(&after),
+            "{sou}: session starts at {first}, asked between {} and {}",
+            next(&before),
+            next(&after)
+        );
     }
     let (ok, out) = verify(&s1, d);
     assert!(ok, "verify failed:\n{out}");
@@ -222,15 +247,34 @@ async fn disk_full_closes_the_session_cleanly() {
     let _u = Unmount(small.clone());
     let (session, loc) = loopback_session().await;
     let rig = "full1";
-    let _sim = Proc::start("sou-sim", &["--count", "6", "--rate", "100", "--dir", d.to_str().unwrap(), "--duration", "40", "--boot", "0.1"], d);
+    let _sim =
+        Proc::start("sou-sim", &["--count", "6", "--rate", "100", "--dir", d.to_str().unwrap(), "--duration", "40", "--boot", "0.1"], d);
     let glob = format!("{}/ttySOU*", d.display());
-    let _bridge = Proc::start("sou-bridge", &["--rig", rig, "--port", &glob, "--connect", &loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting", "--rescan", "0.2"], d);
+    let _bridge = Proc::start(
+        "sou-bridge",
+        &["--rig", rig, "--port", &glob, "--connect", &loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting", "--rescan", "0.2"],
+        d,
+    );
     let status_key = keys::bridge_status(rig);
     assert!(eventually(Duration::from_secs(20), || query_json(&session, &status_key, None)).await.is_some());
     let mut rec = Proc::start(
         "mocap-record",
-        &["run", "--out", small.to_str().unwrap(), "--rig", rig, "--recorder", "full", "--name", "big", "--connect", &loc,
-          "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"],
+        &[
+            "run",
+            "--out",
+            small.to_str().unwrap(),
+            "--rig",
+            rig,
+            "--recorder",
+            "full",
+            "--name",
+            "big",
+            "--connect",
+            &loc,
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--no-multicast-scouting",
+        ],
         d,
     );
     // 96 KiB fill up within seconds at 600 samples/s; the recorder closes the session and goes on.
@@ -285,7 +329,19 @@ impl OverLink {
         let bridge = Proc::start_in(
             Some(&net.a),
             "sou-bridge",
-            &["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--listen", &bridge_ep, "--no-multicast-scouting", "--rescan", "0.2"],
+            &[
+                "--rig",
+                rig,
+                "--port",
+                &glob,
+                "--log",
+                log.to_str().unwrap(),
+                "--listen",
+                &bridge_ep,
+                "--no-multicast-scouting",
+                "--rescan",
+                "0.2",
+            ],
             d,
         );
         std::thread::sleep(Duration::from_secs(2));
@@ -294,8 +350,24 @@ impl OverLink {
         let rec = Proc::start_in(
             Some(&net.b),
             "mocap-record",
-            &["run", "--out", out.to_str().unwrap(), "--rig", rig, "--recorder", "laptop", "--name", name, "--connect", &bridge_ep,
-              "--listen", &rec_ep, "--no-multicast-scouting", "--stop-timeout", stop_timeout],
+            &[
+                "run",
+                "--out",
+                out.to_str().unwrap(),
+                "--rig",
+                rig,
+                "--recorder",
+                "laptop",
+                "--name",
+                name,
+                "--connect",
+                &bridge_ep,
+                "--listen",
+                &rec_ep,
+                "--no-multicast-scouting",
+                "--stop-timeout",
+                stop_timeout,
+            ],
             d,
         );
         let session = out.join(name);
@@ -347,7 +419,10 @@ async fn lossy_link_with_blackout_loses_nothing() {
     let meta = session_json(&s);
     assert_eq!(meta["status"], "stopped", "{meta}");
     let recovered: u64 = meta["streams"].as_array().unwrap().iter().map(|x| x["recovered"].as_u64().unwrap()).sum();
-    println!("lossy link: recovered {recovered} samples; {}", reply.lines().filter(|l| l.contains("received") || l.contains("lost")).collect::<Vec<_>>().join(" "));
+    println!(
+        "lossy link: recovered {recovered} samples; {}",
+        reply.lines().filter(|l| l.contains("received") || l.contains("lost")).collect::<Vec<_>>().join(" ")
+    );
     // No assertion on `recovered`: over TCP the blackout's samples usually arrive late but in order
     // (nothing to recover); what must hold is that nothing is lost, checked below against the log.
     let (ok, v) = verify(&s, d);
@@ -375,8 +450,15 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let net = NetPair::new("stall");
-    let link = OverLink::start(&net, d, "stall", &["--count", "6", "--rate", "200", "--format", "v3", "--duration", "90", "--boot", "0.2"],
-        "@500000", "stall", "60");
+    let link = OverLink::start(
+        &net,
+        d,
+        "stall",
+        &["--count", "6", "--rate", "200", "--format", "v3", "--duration", "90", "--boot", "0.2"],
+        "@500000",
+        "stall",
+        "60",
+    );
     let (rig, log, bridge_ep, s) = (link.rig, &link.log, &link.bridge_ep, link.session.clone());
     std::thread::sleep(Duration::from_secs(2));
     let lines = || std::fs::read_to_string(log).map(|t| t.lines().count()).unwrap_or(0);
@@ -391,7 +473,12 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
     let rate = (l1 - l0) as f64 / (t1 - t0).as_secs_f64();
     assert!(rate > 0.93 * 1200.0, "the bridge logged {rate:.0} frames/s while the link stalled, the units send 1,200/s");
     std::thread::sleep(Duration::from_secs(8));
-    let mut status = Proc::start_in(Some(&net.a), "sou-watch", &["--rig", rig, "--status", "--connect", bridge_ep, "--mode", "client", "--no-multicast-scouting"], d);
+    let mut status = Proc::start_in(
+        Some(&net.a),
+        "sou-watch",
+        &["--rig", rig, "--status", "--connect", bridge_ep, "--mode", "client", "--no-multicast-scouting"],
+        d,
+    );
     let (ok, text) = status.wait_output(Duration::from_secs(20));
     assert!(ok, "sou-watch --status: {text}");
     let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("status JSON: {e}: {text}"));
@@ -409,8 +496,10 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
         let span = x["last_seq"].as_u64().unwrap() - x["first_seq"].as_u64().unwrap() + 1;
         assert!(x["lost"] == 0 && x["received"].as_u64() == Some(span) && span > 30 * 200, "{x}");
     }
-    println!("stalled link: {rate:.0} frames/s logged during the stall; recovered {}",
-        streams.iter().map(|x| x["recovered"].as_u64().unwrap()).sum::<u64>());
+    println!(
+        "stalled link: {rate:.0} frames/s logged during the stall; recovered {}",
+        streams.iter().map(|x| x["recovered"].as_u64().unwrap()).sum::<u64>()
+    );
     let (ok, v) = verify(&s, d);
     assert!(ok, "verify:\n{v}");
     // No frame was lost between unit and bridge: every gap the bridge saw in a unit's counter. Two
@@ -434,8 +523,7 @@ async fn a_stalled_link_never_slows_the_bridge_reading_raw_units() {
 /// one frame the unit dropped, and only the drops the simulator explains are excused (see the test
 /// above: `late` on a starved machine, one gap per `unheard_runs` stretch before a port's open).
 fn lost_between_units_and_bridge(sous: &[serde_json::Value], report: &str) -> Vec<String> {
-    let reports: Vec<serde_json::Value> =
-        serde_json::from_str(report.trim()).unwrap_or_else(|e| panic!("sou-sim's report: {e}: {report}"));
+    let reports: Vec<serde_json::Value> = serde_json::from_str(report.trim()).unwrap_or_else(|e| panic!("sou-sim's report: {e}: {report}"));
     let mut lost = Vec::new();
     for u in sous {
         let sou = u["sou"].as_str().unwrap();
@@ -466,10 +554,39 @@ struct UnitsAtFullRate {
 impl UnitsAtFullRate {
     fn start(rig: &str, seconds: u32, bridge_args: &[&str], d: &Path) -> UnitsAtFullRate {
         let ep = format!("tcp/127.0.0.1:{}", mocap_tests::unused_port());
-        let sim = Proc::start("sou-sim", &["--dir", d.to_str().unwrap(), "--count", "6", "--rate", "200", "--format", "v3", "--duration", &seconds.to_string(), "--boot", "0.2"], d);
+        let sim = Proc::start(
+            "sou-sim",
+            &[
+                "--dir",
+                d.to_str().unwrap(),
+                "--count",
+                "6",
+                "--rate",
+                "200",
+                "--format",
+                "v3",
+                "--duration",
+                &seconds.to_string(),
+                "--boot",
+                "0.2",
+            ],
+            d,
+        );
         let glob = format!("{}/ttySOU*@500000", d.display());
         let log = d.join("bridge.log");
-        let mut args = vec!["--rig", rig, "--port", &glob, "--log", log.to_str().unwrap(), "--listen", &ep, "--no-multicast-scouting", "--rescan", "0.2"];
+        let mut args = vec![
+            "--rig",
+            rig,
+            "--port",
+            &glob,
+            "--log",
+            log.to_str().unwrap(),
+            "--listen",
+            &ep,
+            "--no-multicast-scouting",
+            "--rescan",
+            "0.2",
+        ];
         args.extend_from_slice(bridge_args);
         let bridge = Proc::start("sou-bridge", &args, d);
         UnitsAtFullRate { sim, bridge, ep, log }
@@ -484,19 +601,23 @@ impl UnitsAtFullRate {
         let s = eventually(Duration::from_secs(20), || async { zenoh::open(config.clone()).await.ok() })
             .await
             .expect("a client session to the bridge");
-        let status = eventually(Duration::from_secs(20), || {
-            let s = s.clone();
-            async move { query_json(&s, &keys::bridge_status(rig), None).await.filter(|v| v["sous"].as_array().is_some_and(|a| a.len() == 6)) }
-        })
-        .await
-        .expect("the bridge's status with 6 units");
+        let status =
+            eventually(Duration::from_secs(20), || {
+                let s = s.clone();
+                async move {
+                    query_json(&s, &keys::bridge_status(rig), None).await.filter(|v| v["sous"].as_array().is_some_and(|a| a.len() == 6))
+                }
+            })
+            .await
+            .expect("the bridge's status with 6 units");
         (s, status)
     }
 
     /// Stops units and bridge (the bridge must stop cleanly) and returns the units whose frames
     /// went missing between unit and bridge ([`lost_between_units_and_bridge`]).
     fn stop(self, rig: &str, d: &Path) -> Vec<String> {
-        let mut watch = Proc::start("sou-watch", &["--rig", rig, "--status", "--connect", &self.ep, "--mode", "client", "--no-multicast-scouting"], d);
+        let mut watch =
+            Proc::start("sou-watch", &["--rig", rig, "--status", "--connect", &self.ep, "--mode", "client", "--no-multicast-scouting"], d);
         let (ok, text) = watch.wait_output(Duration::from_secs(20));
         assert!(ok, "sou-watch --status: {text}");
         let st: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("status JSON: {e}: {text}"));
@@ -587,7 +708,12 @@ async fn queries_over_a_stalled_link(cache: bool) {
             for sel in selectors {
                 // Fire and forget: the replies cannot reach us while frozen. (A cache replies on
                 // the stream's own key, as zenoh-ext's recovery accepts.)
-                let _ = s.get(sel).accept_replies(ReplyKeyExpr::Any).consolidation(ConsolidationMode::None).timeout(Duration::from_millis(500)).await;
+                let _ = s
+                    .get(sel)
+                    .accept_replies(ReplyKeyExpr::Any)
+                    .consolidation(ConsolidationMode::None)
+                    .timeout(Duration::from_millis(500))
+                    .await;
                 asked += 1;
             }
         }
@@ -605,7 +731,13 @@ async fn queries_over_a_stalled_link(cache: bool) {
         false => format!("{}?epoch={epoch};from=0;to=100000000", keys::bridge_history(rig, &sous[0])),
         true => format!("{}/@adv/**", keys::sou(rig, &sous[0])),
     };
-    let got = s.get(control.clone()).accept_replies(ReplyKeyExpr::Any).consolidation(ConsolidationMode::None).timeout(Duration::from_secs(5)).await.unwrap();
+    let got = s
+        .get(control.clone())
+        .accept_replies(ReplyKeyExpr::Any)
+        .consolidation(ConsolidationMode::None)
+        .timeout(Duration::from_secs(5))
+        .await
+        .unwrap();
     let mut answers = 0;
     while let Ok(r) = got.recv_async().await {
         answers += usize::from(r.result().is_ok());
@@ -650,7 +782,8 @@ async fn an_advanced_subscriber_recovers_what_a_congested_link_dropped() {
     let (s, status) = units.slow_reader(rig).await;
     let sou = status["sous"][0]["sou"].as_str().unwrap().to_string();
     let key = keys::sou(rig, &sou);
-    let seq_of = |sample: &zenoh::sample::Sample| mocap_wire::decode::<mocap_wire::SouSample>(&sample.payload().to_bytes()).ok().map(|x| x.seq);
+    let seq_of =
+        |sample: &zenoh::sample::Sample| mocap_wire::decode::<mocap_wire::SouSample>(&sample.payload().to_bytes()).ok().map(|x| x.seq);
     // The plain subscriber takes every stream (the link carries the bridge's full load) and, while
     // `frozen`, holds the thread that reads this link.
     let frozen = Arc::new(AtomicBool::new(false));
@@ -685,7 +818,13 @@ async fn an_advanced_subscriber_recovers_what_a_congested_link_dropped() {
         .expect("an AdvancedSubscriber with recovery");
     let missed = Arc::new(AtomicU64::new(0));
     let m = missed.clone();
-    let _misses = sub.sample_miss_listener().callback(move |miss| { m.fetch_add(u64::from(miss.nb()), Ordering::Relaxed); }).await.unwrap();
+    let _misses = sub
+        .sample_miss_listener()
+        .callback(move |miss| {
+            m.fetch_add(u64::from(miss.nb()), Ordering::Relaxed);
+        })
+        .await
+        .unwrap();
     tokio::time::sleep(Duration::from_secs(3)).await;
     frozen.store(true, Ordering::Relaxed);
     tokio::time::sleep(Duration::from_secs(6)).await;
@@ -726,8 +865,20 @@ async fn an_unwritable_output_directory_is_a_clear_error() {
     let (_session, loc) = loopback_session().await;
     let mut rec = Proc::start(
         "mocap-record",
-        &["run", "--out", ro.to_str().unwrap(), "--rig", "ro1", "--name", "walk", "--connect", &loc, "--listen", "tcp/127.0.0.1:0",
-          "--no-multicast-scouting"],
+        &[
+            "run",
+            "--out",
+            ro.to_str().unwrap(),
+            "--rig",
+            "ro1",
+            "--name",
+            "walk",
+            "--connect",
+            &loc,
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--no-multicast-scouting",
+        ],
         d,
     );
     let (ok, _) = rec.wait_output(Duration::from_secs(30));
@@ -743,14 +894,18 @@ async fn an_unwritable_output_directory_is_a_clear_error() {
 /// gets a reply. (Regression: issue 11.)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn forged_samples_and_wildcard_commands_leave_no_trace() {
-    use mocap_wire::{encode, decode, DeviceStamp, Orientation, RawImu, RawSample, SouSample, WIRE_VERSION};
+    use mocap_wire::{decode, encode, DeviceStamp, Orientation, RawImu, RawSample, SouSample, WIRE_VERSION};
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let (session, loc) = loopback_session().await;
     let rig = "forge";
     let _sim = Proc::start("sou-sim", &["--count", "2", "--dir", d.to_str().unwrap(), "--duration", "60", "--boot", "0.2"], d);
     let glob = format!("{}/ttySOU*", d.display());
-    let _bridge = Proc::start("sou-bridge", &["--rig", rig, "--port", &glob, "--connect", &loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting", "--rescan", "0.2"], d);
+    let _bridge = Proc::start(
+        "sou-bridge",
+        &["--rig", rig, "--port", &glob, "--connect", &loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting", "--rescan", "0.2"],
+        d,
+    );
     let out = d.join("s");
     let z = ["--connect", loc.as_str(), "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
     let mut args = vec!["run", "--out", out.to_str().unwrap(), "--rig", rig, "--recorder", "rec"];
@@ -777,8 +932,15 @@ async fn forged_samples_and_wildcard_commands_leave_no_trace() {
     let last = real.lock().unwrap().last().cloned().expect("no N0 sample seen");
     let fake = |seq: u64| SouSample { seq, nodes: [Some(Orientation::Quat { w: 0.0, x: 0.0, y: 1.0, z: 0.0 }), None], ..last.clone() };
     let raw = RawSample {
-        format: WIRE_VERSION, sou: "N1".into(), epoch: last.epoch, seq: 3, t_us: 1, arrival_us: 1,
-        device: DeviceStamp { seq: 0, t_us: 0, flags: 0x01 }, ranges: 0x0f, clipped: 0,
+        format: WIRE_VERSION,
+        sou: "N1".into(),
+        epoch: last.epoch,
+        seq: 3,
+        t_us: 1,
+        arrival_us: 1,
+        device: DeviceStamp { seq: 0, t_us: 0, flags: 0x01 },
+        ranges: 0x0f,
+        clipped: 0,
         sensors: [Some(RawImu::from_counts([1, 2, 3, 4, 5, 6, 7, 8, 9])), None],
     };
     let forged_behind = fake(last.seq - 5);
@@ -792,7 +954,11 @@ async fn forged_samples_and_wildcard_commands_leave_no_trace() {
     // Wildcard queries carry no command; a command on the exact key with no payload is answered.
     let wild = format!("mocap/{rig}/recorder/*/control");
     for (key, payload) in [("mocap/**", Some("mark wild")), (wild.as_str(), Some("stop")), (control.as_str(), None)] {
-        let mut g = session.get(key).target(zenoh::query::QueryTarget::All).consolidation(zenoh::query::ConsolidationMode::None).timeout(Duration::from_secs(3));
+        let mut g = session
+            .get(key)
+            .target(zenoh::query::QueryTarget::All)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(Duration::from_secs(3));
         if let Some(p) = payload {
             g = g.payload(p.to_string());
         }
@@ -801,7 +967,11 @@ async fn forged_samples_and_wildcard_commands_leave_no_trace() {
         while let Ok(r) = rx.recv_async().await {
             match r.result() {
                 // Read-only queryables (status) answer any query that reaches them.
-                Ok(s) => assert!(!s.key_expr().as_str().ends_with("/control"), "{key}: a control key carried out a wildcard or empty command: {:?}", s.payload().try_to_string()),
+                Ok(s) => assert!(
+                    !s.key_expr().as_str().ends_with("/control"),
+                    "{key}: a control key carried out a wildcard or empty command: {:?}",
+                    s.payload().try_to_string()
+                ),
                 Err(e) => {
                     let t = e.payload().try_to_string().unwrap().to_string();
                     if t.contains("exactly") || t.contains("no command") {
@@ -826,7 +996,12 @@ async fn forged_samples_and_wildcard_commands_leave_no_trace() {
     let conflicts: Vec<u64> = n0["conflict_seqs"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
     // The copy behind the live stream is refused outright; the one ahead of the bridge wins the race
     // for its seq (nothing can tell it from the real one yet) and the real one is then the conflict.
-    assert!(conflicts.contains(&forged_behind.seq) && conflicts.contains(&forged_ahead.seq), "conflicts {conflicts:?}, want {} and {}", forged_behind.seq, forged_ahead.seq);
+    assert!(
+        conflicts.contains(&forged_behind.seq) && conflicts.contains(&forged_ahead.seq),
+        "conflicts {conflicts:?}, want {} and {}",
+        forged_behind.seq,
+        forged_ahead.seq
+    );
     assert_eq!(n0["lost"], 0);
     let (ok, text) = verify(&out.join("take"), d);
     assert!(ok, "verify: {text}");

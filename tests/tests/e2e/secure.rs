@@ -174,7 +174,10 @@ fn run_bin(name: &str, args: &[&str]) -> (bool, String) {
 fn assert_second_refused(name: &str, args: &[&str], key: &str) {
     let o = Command::new(bin(name)).args(args).env("RUST_LOG", "warn").stdin(std::process::Stdio::null()).output().unwrap();
     let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-    assert!(!o.status.success() && text.contains(&format!("another node already serves {key}")), "a second {name} on {key} was not refused: {text}");
+    assert!(
+        !o.status.success() && text.contains(&format!("another node already serves {key}")),
+        "a second {name} on {key} was not refused: {text}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -199,19 +202,33 @@ async fn roles_hold_for_every_identity() {
 
     let glob = format!("{}/ttySOU*", d.display());
     let bridge = Proc::start("sou-bridge", &["-c", &cfg("bridge"), "--listen", &hub, "--rig", rig, "--port", &glob, "--rescan", "0.2"], d);
-    let _sim = Proc::start("sou-sim", &["--count", "2", "--dir", d.to_str().unwrap(), "--rate", "100", "--duration", "120", "--boot", "0.2"], d);
+    let _sim =
+        Proc::start("sou-sim", &["--count", "2", "--dir", d.to_str().unwrap(), "--rate", "100", "--duration", "120", "--boot", "0.2"], d);
 
     // Refused at the door: no certificate, a certificate from another CA, a wrong password, no
     // password, plain TCP to the hub's port.
-    let no_cert = client(&certs, "recorder", &[("transport/link/tls/connect_certificate", "null"), ("transport/link/tls/connect_private_key", "null")]).await;
+    let no_cert = client(
+        &certs,
+        "recorder",
+        &[("transport/link/tls/connect_certificate", "null"), ("transport/link/tls/connect_private_key", "null")],
+    )
+    .await;
     let rogue_ca = client(&rogue, "recorder", &[]).await;
     let wrong_pw = client(&certs, "recorder", &[("transport/auth/usrpwd/password", "\"wrong-password\"")]).await;
     let no_pw = client(&certs, "recorder", &[("transport/auth/usrpwd/user", "null"), ("transport/auth/usrpwd/password", "null")]).await;
-    let plain = client(&certs, "recorder", &[
-        ("transport/link/protocols", "[\"tcp\"]"),
-        ("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]")),
-    ]).await;
-    for (what, r) in [("no certificate", &no_cert), ("another CA", &rogue_ca), ("wrong password", &wrong_pw), ("no password", &no_pw), ("plain tcp", &plain)] {
+    let plain = client(
+        &certs,
+        "recorder",
+        &[("transport/link/protocols", "[\"tcp\"]"), ("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))],
+    )
+    .await;
+    for (what, r) in [
+        ("no certificate", &no_cert),
+        ("another CA", &rogue_ca),
+        ("wrong password", &wrong_pw),
+        ("no password", &no_pw),
+        ("plain tcp", &plain),
+    ] {
         assert!(r.is_err(), "{what}: a session opened; bridge stderr:\n{}", bridge.stderr_text());
         eprintln!("{what}: refused at the door ({})", r.as_ref().err().unwrap());
     }
@@ -228,16 +245,59 @@ async fn roles_hold_for_every_identity() {
     .unwrap_or_else(|| panic!("no bridge status with two units; bridge stderr:\n{}", bridge.stderr_text()));
     let epoch = st["epoch"].as_u64().unwrap();
     let out = d.join("sessions");
-    let recorder = Proc::start("mocap-record", &["run", "-c", &cfg("recorder"), "--out", out.to_str().unwrap(), "--rig", rig, "--recorder", "recorder"], d);
-    let smooth = Proc::start("mocap-process", &["stream", "-c", &cfg("smooth"), "--rig", rig, "--name", "smooth",
-        "--output", &format!("mocap/{rig}/smooth"), "--smooth", "one-euro:mincutoff=1,beta=0.05", "--body", &two_unit_body(d)], d);
-    let tpose = Proc::start("mocap-process", &["stream", "-c", &cfg("tpose"), "--rig", rig, "--name", "tpose",
-        "--input", &format!("mocap/{rig}/smooth/pose"), "--output", &format!("mocap/{rig}"), "--body", &two_unit_body(d)], d);
+    let recorder = Proc::start(
+        "mocap-record",
+        &["run", "-c", &cfg("recorder"), "--out", out.to_str().unwrap(), "--rig", rig, "--recorder", "recorder"],
+        d,
+    );
+    let smooth = Proc::start(
+        "mocap-process",
+        &[
+            "stream",
+            "-c",
+            &cfg("smooth"),
+            "--rig",
+            rig,
+            "--name",
+            "smooth",
+            "--output",
+            &format!("mocap/{rig}/smooth"),
+            "--smooth",
+            "one-euro:mincutoff=1,beta=0.05",
+            "--body",
+            &two_unit_body(d),
+        ],
+        d,
+    );
+    let tpose = Proc::start(
+        "mocap-process",
+        &[
+            "stream",
+            "-c",
+            &cfg("tpose"),
+            "--rig",
+            rig,
+            "--name",
+            "tpose",
+            "--input",
+            &format!("mocap/{rig}/smooth/pose"),
+            "--output",
+            &format!("mocap/{rig}"),
+            "--body",
+            &two_unit_body(d),
+        ],
+        d,
+    );
     let rec_status = format!("mocap/{rig}/recorder/recorder/status");
     let tpose_status = format!("mocap/{rig}/processor/tpose/status");
     for k in [&rec_status, &tpose_status, &format!("mocap/{rig}/smooth/processor/smooth/status")] {
         eventually(Duration::from_secs(30), || query_json(&operator, k, None)).await.unwrap_or_else(|| {
-            panic!("{k} did not answer; recorder:\n{}\nsmooth:\n{}\ntpose:\n{}", recorder.stderr_text(), smooth.stderr_text(), tpose.stderr_text())
+            panic!(
+                "{k} did not answer; recorder:\n{}\nsmooth:\n{}\ntpose:\n{}",
+                recorder.stderr_text(),
+                smooth.stderr_text(),
+                tpose.stderr_text()
+            )
         });
     }
 
@@ -245,12 +305,33 @@ async fn roles_hold_for_every_identity() {
     // ACL allows them) refuse to start beside the running ones. (Run to completion with a timeout.)
     let second_out = d.join("second");
     let rec_args = ["run", "-c", &cfg("recorder"), "--out", second_out.to_str().unwrap(), "--rig", rig, "--recorder", "recorder"];
-    let tpose_args = ["stream", "-c", &cfg("tpose"), "--rig", rig, "--name", "tpose", "--input", &format!("mocap/{rig}/smooth/pose"),
-                      "--output", &format!("mocap/{rig}"), "--body", &two_unit_body(d)];
+    let tpose_args = [
+        "stream",
+        "-c",
+        &cfg("tpose"),
+        "--rig",
+        rig,
+        "--name",
+        "tpose",
+        "--input",
+        &format!("mocap/{rig}/smooth/pose"),
+        "--output",
+        &format!("mocap/{rig}"),
+        "--body",
+        &two_unit_body(d),
+    ];
     let (ra, ta) = (rec_args.map(String::from), tpose_args.map(String::from));
     let two = tokio::task::spawn_blocking(move || {
-        assert_second_refused("mocap-record", &ra.iter().map(String::as_str).collect::<Vec<_>>(), &format!("mocap/{rig}/recorder/recorder/control"));
-        assert_second_refused("mocap-process", &ta.iter().map(String::as_str).collect::<Vec<_>>(), &format!("mocap/{rig}/processor/tpose/control"));
+        assert_second_refused(
+            "mocap-record",
+            &ra.iter().map(String::as_str).collect::<Vec<_>>(),
+            &format!("mocap/{rig}/recorder/recorder/control"),
+        );
+        assert_second_refused(
+            "mocap-process",
+            &ta.iter().map(String::as_str).collect::<Vec<_>>(),
+            &format!("mocap/{rig}/processor/tpose/control"),
+        );
     });
     tokio::time::timeout(Duration::from_secs(60), two).await.expect("a second node neither refused nor stopped").unwrap();
 
@@ -264,7 +345,8 @@ async fn roles_hold_for_every_identity() {
         sess.insert(id, client(&certs, id, &[]).await.unwrap_or_else(|e| panic!("{id}: {e}")));
     }
     let op_pw = format!("\"{}\"", password(&certs, "operator"));
-    let mismatch = client(&certs, "watch", &[("transport/auth/usrpwd/user", "\"operator\""), ("transport/auth/usrpwd/password", &op_pw)]).await;
+    let mismatch =
+        client(&certs, "watch", &[("transport/auth/usrpwd/user", "\"operator\""), ("transport/auth/usrpwd/password", &op_pw)]).await;
     // Zenoh cannot bind a user name to a certificate at the door (its usrpwd check never sees the
     // certificate); the session opens but matches no ACL subject: it must get nothing at all.
     let mismatch = mismatch.expect("a cert/user mismatch opens a session in zenoh 1.10.2 (documented); it must get nothing");
@@ -281,8 +363,7 @@ async fn roles_hold_for_every_identity() {
     let bridge_control = format!("mocap/{rig}/bridge/control");
     let tpose_control = format!("mocap/{rig}/processor/tpose/control");
     let commands_before = query_json(&operator, &status_key, None).await.unwrap()["control"]["commands"].as_u64().unwrap();
-    let wrong: Vec<(&str, &zenoh::Session)> =
-        sess.iter().map(|(k, v)| (*k, v)).chain(std::iter::once(("mismatch", &mismatch))).collect();
+    let wrong: Vec<(&str, &zenoh::Session)> = sess.iter().map(|(k, v)| (*k, v)).chain(std::iter::once(("mismatch", &mismatch))).collect();
     let mut attempts = Vec::new();
     for (id, s) in &wrong {
         for (key, cmd) in [
@@ -303,8 +384,17 @@ async fn roles_hold_for_every_identity() {
         (id, key, r)
     });
     for (id, key, r) in futures::future::join_all(attempts).await {
-        assert!(r.is_empty(), "{id}: a command query on {key} was answered ({} replies): {:?}", r.len(),
-            r.iter().map(|x| String::from_utf8_lossy(match x { Ok(b) | Err(b) => b }).to_string()).collect::<Vec<_>>());
+        assert!(
+            r.is_empty(),
+            "{id}: a command query on {key} was answered ({} replies): {:?}",
+            r.len(),
+            r.iter()
+                .map(|x| String::from_utf8_lossy(match x {
+                    Ok(b) | Err(b) => b,
+                })
+                .to_string())
+                .collect::<Vec<_>>()
+        );
     }
     let st = query_json(&operator, &rec_status, None).await.unwrap();
     assert_eq!(st["recording"], true, "the recording stopped: {st}");
@@ -314,7 +404,10 @@ async fn roles_hold_for_every_identity() {
     assert_eq!(commands_after, commands_before, "a refused command reached the bridge's control");
     let tp = query_json(&operator, &tpose_status, None).await.unwrap();
     assert_eq!(tp["tpose_requests"], 0, "a refused tpose reached the processor: {tp}");
-    assert!(std::fs::read_dir(&out).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().starts_with("evil")), "a refused start opened a session");
+    assert!(
+        std::fs::read_dir(&out).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().starts_with("evil")),
+        "a refused start opened a session"
+    );
 
     // ---- attacks: forged data, phantom units, impostor queryables --------------------------------------
     let next = st["streams"].as_array().unwrap().iter().filter_map(|s| s["last_seq"].as_u64()).max().unwrap_or(0) + 50;
@@ -330,7 +423,11 @@ async fn roles_hold_for_every_identity() {
         ("intruder", format!("mocap/{rig}/sou/N0"), forged_sample("N0", epoch, next + 3)),
     ];
     let mut tokens = Vec::new();
-    for (id, key) in [("processor", format!("mocap/{rig}/alive/pose")), ("watch", format!("mocap/{rig}/alive/N9")), ("recorder", format!("mocap/{rig}/alive/N8"))] {
+    for (id, key) in [
+        ("processor", format!("mocap/{rig}/alive/pose")),
+        ("watch", format!("mocap/{rig}/alive/N9")),
+        ("recorder", format!("mocap/{rig}/alive/N8")),
+    ] {
         tokens.push(sess[id].liveliness().declare_token(key).await.unwrap());
     }
     let mut impostors = Vec::new();
@@ -360,7 +457,11 @@ async fn roles_hold_for_every_identity() {
     }
     assert!(has_payload(&observer, &own_pose), "positive control: the processor may publish on the rig's pose key");
     let phantom = alive(&operator, rig).await;
-    assert_eq!(phantom, BTreeSet::from([format!("mocap/{rig}/alive/N0"), format!("mocap/{rig}/alive/N1")]), "liveliness seen by the operator");
+    assert_eq!(
+        phantom,
+        BTreeSet::from([format!("mocap/{rig}/alive/N0"), format!("mocap/{rig}/alive/N1")]),
+        "liveliness seen by the operator"
+    );
     for (key, payload, want) in [
         (format!("mocap/{rig}/recorder/processor/control"), "status", 0),
         (rec_control.clone(), "status", 1),
@@ -393,14 +494,31 @@ async fn roles_hold_for_every_identity() {
     let summary: serde_json::Value = r
         .iter()
         .rev()
-        .find_map(|x| match x { Ok(b) => serde_json::from_slice(b).ok(), _ => None })
-        .unwrap_or_else(|| panic!("no history summary among {} replies (last: {:?})", r.len(), r.last().map(|x| match x { Ok(b) | Err(b) => String::from_utf8_lossy(b).to_string() })));
+        .find_map(|x| match x {
+            Ok(b) => serde_json::from_slice(b).ok(),
+            _ => None,
+        })
+        .unwrap_or_else(|| {
+            panic!(
+                "no history summary among {} replies (last: {:?})",
+                r.len(),
+                r.last().map(|x| match x {
+                    Ok(b) | Err(b) => String::from_utf8_lossy(b).to_string(),
+                })
+            )
+        });
     assert!(samples <= 1000 && samples > 0, "watch's full-range history query got {samples} samples");
     let served = summary["served"].as_array().unwrap();
     assert_eq!(served[1].as_u64().unwrap() - served[0].as_u64().unwrap() + 1, samples as u64, "{summary}");
-    let bytes: usize = r.iter().map(|x| match x { Ok(b) | Err(b) => b.len() }).sum();
+    let bytes: usize = r
+        .iter()
+        .map(|x| match x {
+            Ok(b) | Err(b) => b.len(),
+        })
+        .sum();
     eprintln!("history: one full-range reader query → {} replies, {bytes} bytes; summary {summary}", r.len());
-    let wrong_epoch = replies(&sess["watch"], &format!("mocap/{rig}/bridge/history/N0?epoch=1;from=0;to=10"), None, Duration::from_secs(2)).await;
+    let wrong_epoch =
+        replies(&sess["watch"], &format!("mocap/{rig}/bridge/history/N0?epoch=1;from=0;to=10"), None, Duration::from_secs(2)).await;
     match wrong_epoch.as_slice() {
         [Err(b)] => {
             let v: serde_json::Value = serde_json::from_slice(b).unwrap();
@@ -429,14 +547,11 @@ async fn roles_hold_for_every_identity() {
     // (Their own puts reach their own local subscriber; nothing else may.)
     let own_intruder = forged_sample("N0", epoch, next + 3);
     let own_mismatch = forged_sample("N1", epoch, next + 4);
-    for (what, seen, s, own) in [("mismatch", &mismatch_seen, &mismatch, &own_mismatch), ("intruder", &intruder_seen, &sess["intruder"], &own_intruder)] {
-        let from_network: Vec<String> = seen
-            .lock()
-            .unwrap()
-            .iter()
-            .filter(|(_, v)| v.iter().any(|p| p != own))
-            .map(|(k, _)| k.clone())
-            .collect();
+    for (what, seen, s, own) in
+        [("mismatch", &mismatch_seen, &mismatch, &own_mismatch), ("intruder", &intruder_seen, &sess["intruder"], &own_intruder)]
+    {
+        let from_network: Vec<String> =
+            seen.lock().unwrap().iter().filter(|(_, v)| v.iter().any(|p| p != own)).map(|(k, _)| k.clone()).collect();
         assert!(from_network.is_empty(), "{what} received samples on {from_network:?}");
         assert!(query_json(s, &status_key, None).await.is_none(), "{what} got a status reply");
         assert!(alive(s, rig).await.is_empty(), "{what} sees liveliness");
@@ -461,8 +576,12 @@ async fn roles_hold_for_every_identity() {
     let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("s1").join("session.json")).unwrap()).unwrap();
     let notes: Vec<&str> = meta["annotations"].as_array().unwrap().iter().filter_map(|a| a["text"].as_str()).collect();
     assert_eq!(notes, vec!["ok-mark"], "annotations");
-    let streams: BTreeSet<String> =
-        meta["streams"].as_array().unwrap().iter().map(|s| format!("{}/{}", s["kind"].as_str().unwrap(), s["sou"].as_str().unwrap())).collect();
+    let streams: BTreeSet<String> = meta["streams"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| format!("{}/{}", s["kind"].as_str().unwrap(), s["sou"].as_str().unwrap()))
+        .collect();
     assert_eq!(streams, BTreeSet::from(["sou/N0".to_string(), "sou/N1".to_string()]), "the session holds a forged stream");
     for s in meta["streams"].as_array().unwrap() {
         assert_eq!((s["conflicts"].as_u64(), s["lost"].as_u64()), (Some(0), Some(0)), "{s}");
@@ -501,37 +620,67 @@ async fn per_rig_identities_stay_in_their_rig() {
     let d = dir.path();
     let certs = d.join("certs");
     let port = unused_port();
-    make_certs(&certs, port, Some("secure-bridge-rigs.json5"), &["bridge", "bridge-bob", "recorder-alice", "recorder-bob", "watch-alice", "operator"]);
+    make_certs(
+        &certs,
+        port,
+        Some("secure-bridge-rigs.json5"),
+        &["bridge", "bridge-bob", "recorder-alice", "recorder-bob", "watch-alice", "operator"],
+    );
     let hub = hub_endpoint(&certs);
     let cfg = |n: &str| certs.join(format!("{n}.json5")).to_str().unwrap().to_string();
     let (ta, tb) = (d.join("a"), d.join("b"));
     std::fs::create_dir_all(&ta).unwrap();
     std::fs::create_dir_all(&tb).unwrap();
-    let bridge = Proc::start("sou-bridge", &["-c", &cfg("bridge"), "--listen", &hub, "--rig", "alice", "--port", &format!("{}/ttySOU*", ta.display()), "--rescan", "0.2"], d);
-    let _sa = Proc::start("sou-sim", &["--count", "1", "--dir", ta.to_str().unwrap(), "--rate", "50", "--duration", "90", "--boot", "0.2"], d);
-    let _sb = Proc::start("sou-sim", &["--count", "1", "--dir", tb.to_str().unwrap(), "--rate", "50", "--duration", "90", "--boot", "0.2"], d);
+    let bridge = Proc::start(
+        "sou-bridge",
+        &["-c", &cfg("bridge"), "--listen", &hub, "--rig", "alice", "--port", &format!("{}/ttySOU*", ta.display()), "--rescan", "0.2"],
+        d,
+    );
+    let _sa =
+        Proc::start("sou-sim", &["--count", "1", "--dir", ta.to_str().unwrap(), "--rate", "50", "--duration", "90", "--boot", "0.2"], d);
+    let _sb =
+        Proc::start("sou-sim", &["--count", "1", "--dir", tb.to_str().unwrap(), "--rate", "50", "--duration", "90", "--boot", "0.2"], d);
     let operator = eventually(Duration::from_secs(20), || async { client(&certs, "operator", &[]).await.ok() })
         .await
         .unwrap_or_else(|| panic!("operator could not connect; hub stderr:\n{}", bridge.stderr_text()));
-    let bob = Proc::start("sou-bridge", &["-c", &cfg("bridge-bob"), "--rig", "bob", "--port", &format!("{}/ttySOU*", tb.display()), "--rescan", "0.2"], d);
+    let bob = Proc::start(
+        "sou-bridge",
+        &["-c", &cfg("bridge-bob"), "--rig", "bob", "--port", &format!("{}/ttySOU*", tb.display()), "--rescan", "0.2"],
+        d,
+    );
     for r in ["alice", "bob"] {
         let k = format!("mocap/{r}/bridge/status");
-        eventually(Duration::from_secs(30), || async { query_json(&operator, &k, None).await.filter(|s| s["sous"].as_array().is_some_and(|a| !a.is_empty())) })
-            .await
-            .unwrap_or_else(|| panic!("{k}: no answer; bob's bridge:\n{}", bob.stderr_text()));
+        eventually(Duration::from_secs(30), || async {
+            query_json(&operator, &k, None).await.filter(|s| s["sous"].as_array().is_some_and(|a| !a.is_empty()))
+        })
+        .await
+        .unwrap_or_else(|| panic!("{k}: no answer; bob's bridge:\n{}", bob.stderr_text()));
     }
-    let ra = Proc::start("mocap-record", &["run", "-c", &cfg("recorder-alice"), "--out", d.join("sa").to_str().unwrap(), "--rig", "alice", "--recorder", "recorder-alice"], d);
-    let rb = Proc::start("mocap-record", &["run", "-c", &cfg("recorder-bob"), "--out", d.join("sb").to_str().unwrap(), "--rig", "bob", "--recorder", "recorder-bob"], d);
+    let ra = Proc::start(
+        "mocap-record",
+        &["run", "-c", &cfg("recorder-alice"), "--out", d.join("sa").to_str().unwrap(), "--rig", "alice", "--recorder", "recorder-alice"],
+        d,
+    );
+    let rb = Proc::start(
+        "mocap-record",
+        &["run", "-c", &cfg("recorder-bob"), "--out", d.join("sb").to_str().unwrap(), "--rig", "bob", "--recorder", "recorder-bob"],
+        d,
+    );
     let (ka, kb) = ("mocap/alice/recorder/recorder-alice/status", "mocap/bob/recorder/recorder-bob/status");
     for k in [ka, kb] {
-        eventually(Duration::from_secs(30), || query_json(&operator, k, None)).await.unwrap_or_else(|| panic!("{k}: {}{}", ra.stderr_text(), rb.stderr_text()));
+        eventually(Duration::from_secs(30), || query_json(&operator, k, None))
+            .await
+            .unwrap_or_else(|| panic!("{k}: {}{}", ra.stderr_text(), rb.stderr_text()));
     }
     // One name, one node, per rig: a second recorder-alice and a second bridge for bob refuse.
     let (c1, c2, out2) = (cfg("recorder-alice"), cfg("bridge-bob"), d.join("sa2").to_str().unwrap().to_string());
     let none = format!("{}/none/ttySOU*", d.display());
     let two = tokio::task::spawn_blocking(move || {
-        assert_second_refused("mocap-record", &["run", "-c", &c1, "--out", &out2, "--rig", "alice", "--recorder", "recorder-alice"],
-            "mocap/alice/recorder/recorder-alice/control");
+        assert_second_refused(
+            "mocap-record",
+            &["run", "-c", &c1, "--out", &out2, "--rig", "alice", "--recorder", "recorder-alice"],
+            "mocap/alice/recorder/recorder-alice/control",
+        );
         assert_second_refused("sou-bridge", &["-c", &c2, "--rig", "bob", "--port", &none], "mocap/bob/bridge/control");
     });
     tokio::time::timeout(Duration::from_secs(60), two).await.expect("a second node neither refused nor stopped").unwrap();
@@ -600,7 +749,10 @@ async fn secure_soak() {
         for e in std::fs::read_dir(&certs).unwrap() {
             let p = e.unwrap().path();
             if p.extension().and_then(|x| x.to_str()) == Some("json5") {
-                let t = std::fs::read_to_string(&p).unwrap().replace("quic/", &format!("{proto}/")).replace("[\"quic\"]", &format!("[\"{proto}\"]"));
+                let t = std::fs::read_to_string(&p)
+                    .unwrap()
+                    .replace("quic/", &format!("{proto}/"))
+                    .replace("[\"quic\"]", &format!("[\"{proto}\"]"));
                 std::fs::write(&p, t).unwrap();
             }
         }
@@ -609,25 +761,81 @@ async fn secure_soak() {
     let cfg = |n: &str| certs.join(format!("{n}.json5")).to_str().unwrap().to_string();
     let rig = "soak";
     let log = d.join("bridge-table4.log");
-    let mut sim = Proc::start("sou-sim", &["--count", "6", "--dir", d.to_str().unwrap(), "--rate", "100", "--duration", &(secs + 120).to_string(), "--boot", "0.2"], d);
+    let mut sim = Proc::start(
+        "sou-sim",
+        &["--count", "6", "--dir", d.to_str().unwrap(), "--rate", "100", "--duration", &(secs + 120).to_string(), "--boot", "0.2"],
+        d,
+    );
     let glob = format!("{}/ttySOU*", d.display());
-    let mut bridge = Proc::start("sou-bridge", &["-c", &cfg("bridge"), "--listen", &hub, "--rig", rig, "--port", &glob, "--rescan", "0.2", "--log", log.to_str().unwrap()], d);
-    let operator = eventually(Duration::from_secs(30), || async { client(&certs, "operator", &[]).await.ok() }).await.expect("operator session");
+    let mut bridge = Proc::start(
+        "sou-bridge",
+        &["-c", &cfg("bridge"), "--listen", &hub, "--rig", rig, "--port", &glob, "--rescan", "0.2", "--log", log.to_str().unwrap()],
+        d,
+    );
+    let operator =
+        eventually(Duration::from_secs(30), || async { client(&certs, "operator", &[]).await.ok() }).await.expect("operator session");
     let status_key = format!("mocap/{rig}/bridge/status");
-    eventually(Duration::from_secs(30), || async { query_json(&operator, &status_key, None).await.filter(|s| s["sous"].as_array().is_some_and(|a| a.len() == 6)) })
-        .await
-        .unwrap_or_else(|| panic!("no six units; bridge:\n{}", bridge.stderr_text()));
+    eventually(Duration::from_secs(30), || async {
+        query_json(&operator, &status_key, None).await.filter(|s| s["sous"].as_array().is_some_and(|a| a.len() == 6))
+    })
+    .await
+    .unwrap_or_else(|| panic!("no six units; bridge:\n{}", bridge.stderr_text()));
     let out = d.join("sessions");
-    let mut recorder = Proc::start("mocap-record", &["run", "-c", &cfg("recorder"), "--out", out.to_str().unwrap(), "--rig", rig, "--recorder", "recorder"], d);
-    let mut smooth = Proc::start("mocap-process", &["stream", "-c", &cfg("smooth"), "--rig", rig, "--name", "smooth", "--output", &format!("mocap/{rig}/smooth"), "--smooth", "one-euro:mincutoff=1,beta=0.05"], d);
-    let mut tpose = Proc::start("mocap-process", &["stream", "-c", &cfg("tpose"), "--rig", rig, "--name", "tpose", "--input", &format!("mocap/{rig}/smooth/pose"), "--output", &format!("mocap/{rig}"), "--tpose-seconds", "2"], d);
+    let mut recorder = Proc::start(
+        "mocap-record",
+        &["run", "-c", &cfg("recorder"), "--out", out.to_str().unwrap(), "--rig", rig, "--recorder", "recorder"],
+        d,
+    );
+    let mut smooth = Proc::start(
+        "mocap-process",
+        &[
+            "stream",
+            "-c",
+            &cfg("smooth"),
+            "--rig",
+            rig,
+            "--name",
+            "smooth",
+            "--output",
+            &format!("mocap/{rig}/smooth"),
+            "--smooth",
+            "one-euro:mincutoff=1,beta=0.05",
+        ],
+        d,
+    );
+    let mut tpose = Proc::start(
+        "mocap-process",
+        &[
+            "stream",
+            "-c",
+            &cfg("tpose"),
+            "--rig",
+            rig,
+            "--name",
+            "tpose",
+            "--input",
+            &format!("mocap/{rig}/smooth/pose"),
+            "--output",
+            &format!("mocap/{rig}"),
+            "--tpose-seconds",
+            "2",
+        ],
+        d,
+    );
     let tpose_status = format!("mocap/{rig}/processor/tpose/status");
-    for k in [format!("mocap/{rig}/recorder/recorder/status"), tpose_status.clone(), format!("mocap/{rig}/smooth/processor/smooth/status")] {
+    for k in [format!("mocap/{rig}/recorder/recorder/status"), tpose_status.clone(), format!("mocap/{rig}/smooth/processor/smooth/status")]
+    {
         eventually(Duration::from_secs(30), || query_json(&operator, &k, None)).await.unwrap_or_else(|| panic!("{k} did not answer"));
     }
     let r = query_json(&operator, &format!("mocap/{rig}/recorder/recorder/control"), Some("start soak")).await.expect("start reply");
     assert_eq!(r["ok"], true, "{r}");
-    let counters = |s: &serde_json::Value| (s["zenoh"]["transports_opened"].as_u64().unwrap(), s["zenoh"]["transports_closed"].as_u64().unwrap(), s["zenoh"]["links_closed"].as_u64().unwrap());
+    let counters = |s: &serde_json::Value| {
+        (
+            s["zenoh"]["transports_opened"].as_u64().unwrap(),
+            s["zenoh"]["transports_closed"].as_u64().unwrap(),
+            s["zenoh"]["links_closed"].as_u64().unwrap(),
+        )
+    };
     let base = counters(&query_json(&operator, &status_key, None).await.unwrap());
     let frames0 = query_json(&operator, &tpose_status, None).await.unwrap()["frames"].as_u64().unwrap();
     let t0 = std::time::Instant::now();
@@ -635,7 +843,9 @@ async fn secure_soak() {
     let mut last_frames = frames0;
     while t0.elapsed() < Duration::from_secs(secs) {
         tokio::time::sleep(Duration::from_secs(30.min(secs))).await;
-        for (name, p) in [("bridge", &mut bridge), ("recorder", &mut recorder), ("smooth", &mut smooth), ("tpose", &mut tpose), ("sou-sim", &mut sim)] {
+        for (name, p) in
+            [("bridge", &mut bridge), ("recorder", &mut recorder), ("smooth", &mut smooth), ("tpose", &mut tpose), ("sou-sim", &mut sim)]
+        {
             if let Ok(Some(st)) = p.child.try_wait() {
                 panic!("{name} died after {:?} ({st}):\n{}", t0.elapsed(), p.stderr_text());
             }
@@ -643,8 +853,17 @@ async fn secure_soak() {
         // (On a loaded machine one query can time out: a status that never comes is the failure.)
         let st = eventually(Duration::from_secs(20), || query_json(&operator, &status_key, None)).await.expect("bridge status");
         let c = counters(&st);
-        let f = eventually(Duration::from_secs(20), || query_json(&operator, &tpose_status, None)).await.expect("tpose status")["frames"].as_u64().unwrap();
-        eprintln!("soak {proto} {:>4} s: transports opened {} closed {}, links closed {}; tpose frames +{}", t0.elapsed().as_secs(), c.0 - base.0, c.1 - base.1, c.2 - base.2, f - last_frames);
+        let f = eventually(Duration::from_secs(20), || query_json(&operator, &tpose_status, None)).await.expect("tpose status")["frames"]
+            .as_u64()
+            .unwrap();
+        eprintln!(
+            "soak {proto} {:>4} s: transports opened {} closed {}, links closed {}; tpose frames +{}",
+            t0.elapsed().as_secs(),
+            c.0 - base.0,
+            c.1 - base.1,
+            c.2 - base.2,
+            f - last_frames
+        );
         if c != base {
             drops.push((t0.elapsed().as_secs(), c));
         }

@@ -31,8 +31,28 @@ async fn v3_units_with_faults_through_the_bridge() {
     let truth = d.join("truth.txt");
     let mut sim = Proc::start(
         "sou-sim",
-        &["--count", "2", "--format", "v3", "--dir", d.to_str().unwrap(), "--duration", "16", "--boot", "0.1", "--faults", "all",
-          "--unplug-every", "5", "--unplug-for", "1", "--truth", truth.to_str().unwrap(), "--seed", "3"],
+        &[
+            "--count",
+            "2",
+            "--format",
+            "v3",
+            "--dir",
+            d.to_str().unwrap(),
+            "--duration",
+            "16",
+            "--boot",
+            "0.1",
+            "--faults",
+            "all",
+            "--unplug-every",
+            "5",
+            "--unplug-for",
+            "1",
+            "--truth",
+            truth.to_str().unwrap(),
+            "--seed",
+            "3",
+        ],
         d,
     );
     let (ok, report) = sim.wait_output(Duration::from_secs(60));

@@ -29,8 +29,24 @@ async fn chained_stream_processors_recover_the_joint_motion() {
     let _s1 = Proc::start("mocap-process", &a1, d);
     // Stage 2: chained on stage 1's frames → smoothed frames.
     let in2 = keys::pose_under(&tpose_prefix);
-    let mut a2 = vec!["stream", "--rig", rig, "--input", &in2, "--output", &final_prefix, "--name", "smooth", "--smooth",
-                      "one-euro:mincutoff=3,beta=0.5", "--rate", "50", "--delay-ms", "0", "--no-joints"];
+    let mut a2 = vec![
+        "stream",
+        "--rig",
+        rig,
+        "--input",
+        &in2,
+        "--output",
+        &final_prefix,
+        "--name",
+        "smooth",
+        "--smooth",
+        "one-euro:mincutoff=3,beta=0.5",
+        "--rate",
+        "50",
+        "--delay-ms",
+        "0",
+        "--no-joints",
+    ];
     a2.extend_from_slice(&z);
     let _s2 = Proc::start("mocap-process", &a2, d);
     let ck = keys::processor_control(&tpose_prefix, "tpose");

@@ -289,9 +289,18 @@ async fn open_browser(url: &str) -> (Browser, Cdp) {
     let profile = tempfile::tempdir().unwrap();
     let child = Command::new(&exe)
         .args([
-            "--headless=new", "--no-sandbox", "--no-first-run", "--disable-background-networking", "--disable-component-update",
-            "--disable-sync", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--window-size=1400,900",
-            &format!("--remote-debugging-port={port}"), &format!("--user-data-dir={}", profile.path().display()), "about:blank",
+            "--headless=new",
+            "--no-sandbox",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--use-angle=swiftshader",
+            "--enable-unsafe-swiftshader",
+            "--window-size=1400,900",
+            &format!("--remote-debugging-port={port}"),
+            &format!("--user-data-dir={}", profile.path().display()),
+            "about:blank",
         ])
         .stdin(Stdio::null())
         .stdout(Stdio::null())
@@ -385,7 +394,8 @@ async fn studio_in_a_real_browser() {
     let (mut side, _) = tokio_tungstenite::connect_async(format!("ws://127.0.0.1:{}/ws", c.http)).await.unwrap();
     let side_seen = tokio::spawn(async move {
         wait_for(&mut side, Duration::from_secs(90), |m| {
-            m["type"] == "panel" && m["units"].as_array().is_some_and(|u| u.iter().any(|u| u["sou"] == "N0" && u["alive"] == false && u["seen"] == true))
+            m["type"] == "panel"
+                && m["units"].as_array().is_some_and(|u| u.iter().any(|u| u["sou"] == "N0" && u["alive"] == false && u["seen"] == true))
         })
         .await
         .map(|_| Instant::now())
@@ -394,7 +404,12 @@ async fn studio_in_a_real_browser() {
     cdp.until("6 of 6 online", "document.getElementById('online').textContent.startsWith('6 of 6')", Duration::from_secs(40)).await;
 
     // The skeleton in the published pose: read the drawn bones back and rebuild them from the frame.
-    cdp.until("a processor's pose", "window.studio.shown() && window.studio.shown().source === 'pose' && window.studio.shown().seq > 200", Duration::from_secs(30)).await;
+    cdp.until(
+        "a processor's pose",
+        "window.studio.shown() && window.studio.shown().source === 'pose' && window.studio.shown().seq > 200",
+        Duration::from_secs(30),
+    )
+    .await;
     let body = Body::table1();
     let tpose = bones_of(&body, &PoseFrame { format: 1, epoch: 0, seq: 0, t_us: 0, joints: vec![] });
     let mut compared = 0;
@@ -456,11 +471,27 @@ async fn studio_in_a_real_browser() {
     cdp.call("Input.insertText", json!({"text": "browser01"})).await;
     cdp.click("#rec-start").await;
     let sdir = c.sessions.join("browser01");
-    assert!(eventually(Duration::from_secs(15), || { let p = sdir.clone(); async move { p.is_dir().then_some(()) } }).await.is_some(),
-        "clicking Start recording made no session directory");
-    cdp.until("the recording with live counts", "[...document.querySelectorAll('#recorders .rec')].some(e => /REC browser01 .* received [1-9]/.test(e.textContent))", Duration::from_secs(15)).await;
+    assert!(
+        eventually(Duration::from_secs(15), || {
+            let p = sdir.clone();
+            async move { p.is_dir().then_some(()) }
+        })
+        .await
+        .is_some(),
+        "clicking Start recording made no session directory"
+    );
+    cdp.until(
+        "the recording with live counts",
+        "[...document.querySelectorAll('#recorders .rec')].some(e => /REC browser01 .* received [1-9]/.test(e.textContent))",
+        Duration::from_secs(15),
+    )
+    .await;
     cdp.click("#rec-stop").await;
-    let status = eventually(Duration::from_secs(30), || { let p = sdir.clone(); async move { session_status(&p).filter(|s| s == "stopped") } }).await;
+    let status = eventually(Duration::from_secs(30), || {
+        let p = sdir.clone();
+        async move { session_status(&p).filter(|s| s == "stopped") }
+    })
+    .await;
     assert!(status.is_some(), "clicking Stop did not close the session ({:?})", session_status(&sdir));
     let stop = cdp.until("the stop reply", "window.studio.replies.find(r => r.cmd === 'record_stop')", Duration::from_secs(10)).await;
     assert_eq!(stop["ok"], true, "{stop}");
@@ -470,11 +501,16 @@ async fn studio_in_a_real_browser() {
     cdp.eval("document.getElementById('tpose-countdown').value = '1'").await;
     cdp.click("#tpose").await;
     cdp.until("the countdown", "document.getElementById('countdown').textContent.startsWith('T-pose in')", Duration::from_secs(5)).await;
-    let ack = cdp.until("the T-pose acknowledgement", "document.getElementById('tpose-state').dataset.ack === 'true' && document.getElementById('tpose-state').textContent", Duration::from_secs(20)).await;
+    let ack = cdp
+        .until(
+            "the T-pose acknowledgement",
+            "document.getElementById('tpose-state').dataset.ack === 'true' && document.getElementById('tpose-state').textContent",
+            Duration::from_secs(20),
+        )
+        .await;
     assert!(ack.as_str().unwrap().contains("acknowledged by tpose"), "{ack}");
     let r = cdp.eval("window.studio.replies.find(r => r.cmd === 'tpose')").await;
     assert_eq!(r["replies"][0]["body"]["tpose_seconds"], 2.0, "{r}");
-
 }
 
 // ---- issue 24: a hostile node's status replies, in a real browser ----------------------------
@@ -551,7 +587,8 @@ fn rec2_reply() -> String {
 }
 
 fn p1_reply() -> String {
-    json!({"ok": true, "name": "p1", "output": "mocap/hostile", "frames": "<img src=x onerror=\"window.pwned=8\">", "calibrated": true}).to_string()
+    json!({"ok": true, "name": "p1", "output": "mocap/hostile", "frames": "<img src=x onerror=\"window.pwned=8\">", "calibrated": true})
+        .to_string()
 }
 
 fn big_reply() -> String {
@@ -597,7 +634,8 @@ async fn studio_shows_hostile_status_replies_as_text_in_a_real_browser() {
         && !!document.querySelector('tr.sensor[data-node=\"N0_0\"] .fusion') \
         && document.querySelector('tr.sensor[data-node=\"N0_0\"] .fusion').textContent.includes('clipped'); })()";
     let shown = Instant::now();
-    let r = tokio::time::timeout(Duration::from_secs(60), cdp.until("the hostile replies in the panel", ready, Duration::from_secs(50))).await;
+    let r =
+        tokio::time::timeout(Duration::from_secs(60), cdp.until("the hostile replies in the panel", ready, Duration::from_secs(50))).await;
     if r.is_err() {
         let p = cdp.eval("JSON.stringify(window.studio.panel())").await;
         panic!("the page never showed the hostile replies; the last panel: {p}\nstudio: {}", studio.stderr_text());
@@ -617,7 +655,10 @@ async fn studio_shows_hostile_status_replies_as_text_in_a_real_browser() {
     // 2. The text is shown as text, not markup.
     let ports = cdp.eval("document.getElementById('ports').textContent").await;
     let ports = ports.as_str().unwrap().to_string();
-    assert!(ports.contains("port <img src=x onerror=\"window.pwned=1;document.title='pwned'\">: ?"), "the stray port's path is not shown as text (the unknown state as ?): {ports:?}");
+    assert!(
+        ports.contains("port <img src=x onerror=\"window.pwned=1;document.title='pwned'\">: ?"),
+        "the stray port's path is not shown as text (the unknown state as ?): {ports:?}"
+    );
     assert!(!ports.contains("<script>"), "an unknown port state was shown: {ports:?}");
     assert_eq!(cdp.eval("document.querySelector('#ports img') === null && document.querySelectorAll('#ports *').length === document.querySelectorAll('#ports > div').length").await, true,
         "#ports holds elements other than its text lines: {}", cdp.eval("document.getElementById('ports').innerHTML").await);
@@ -634,8 +675,10 @@ async fn studio_shows_hostile_status_replies_as_text_in_a_real_browser() {
     }
     assert!(html.contains("&lt;img src=x onerror="), "the stray port's path is not in the page as escaped text");
     let fusion = cdp.eval("document.querySelector('tr.sensor[data-node=\"N0_0\"] .fusion').textContent").await;
-    assert!(fusion.as_str().unwrap().contains("mag disturbed") && fusion.as_str().unwrap().contains("clipped acc 0 gyr 1"),
-        "N0_0: the hostile clipped_acc is dropped, the numbers kept: {fusion}");
+    assert!(
+        fusion.as_str().unwrap().contains("mag disturbed") && fusion.as_str().unwrap().contains("clipped acc 0 gyr 1"),
+        "N0_0: the hostile clipped_acc is dropped, the numbers kept: {fusion}"
+    );
     let procs = cdp.eval("document.getElementById('processors').textContent").await;
     assert!(procs.as_str().unwrap().contains("p1 → mocap/hostile (the pose shown): calibrated, – frames"), "{procs}");
     assert!(!procs.as_str().unwrap().contains("big"), "the oversized processor is shown: {procs}");
@@ -645,11 +688,20 @@ async fn studio_shows_hostile_status_replies_as_text_in_a_real_browser() {
     let malformed: Vec<String> = malformed.as_array().unwrap().iter().map(|m| m.as_str().unwrap().to_string()).collect();
     println!("#malformed: {malformed:#?}");
     let wild = format!("malformed status from {}: ", keys::recorder_status(rig, "*"));
-    assert!(malformed.iter().any(|m| m.starts_with(&wild) && m.contains("recorder \"*\"")), "the wildcard recorder is not listed as malformed: {malformed:#?}");
+    assert!(
+        malformed.iter().any(|m| m.starts_with(&wild) && m.contains("recorder \"*\"")),
+        "the wildcard recorder is not listed as malformed: {malformed:#?}"
+    );
     let big = format!("malformed status from {}: ", keys::processor_status(&prefix, "*"));
-    assert!(malformed.iter().any(|m| m.starts_with(&big) && m.contains("more than")), "the oversized reply is not listed as malformed: {malformed:#?}");
+    assert!(
+        malformed.iter().any(|m| m.starts_with(&big) && m.contains("more than")),
+        "the oversized reply is not listed as malformed: {malformed:#?}"
+    );
     assert!(malformed.iter().all(|m| !m.contains("<img") && !m.contains("pwned")), "a refusal quotes the hostile payload: {malformed:#?}");
-    assert_eq!(cdp.eval("document.querySelectorAll('#malformed *').length === document.querySelectorAll('#malformed > div.bad').length").await, true);
+    assert_eq!(
+        cdp.eval("document.querySelectorAll('#malformed *').length === document.querySelectorAll('#malformed > div.bad').length").await,
+        true
+    );
 
     // 4. One recorder, rec2, its hostile fields dropped.
     let recs = cdp.eval("[...document.querySelectorAll('#recorders .rec')].map(e => [e.dataset.recorder, e.textContent])").await;
@@ -671,7 +723,12 @@ async fn studio_shows_hostile_status_replies_as_text_in_a_real_browser() {
     println!("screenshot: {} ({} bytes)", path.display(), png.len());
 
     // 5. Mark and Stop, clicked: sent to rec2's exact control key only (nobody serves it).
-    cdp.until("Mark enabled (rec2 says it records)", "!document.getElementById('rec-mark').disabled && !document.getElementById('rec-stop').disabled", Duration::from_secs(10)).await;
+    cdp.until(
+        "Mark enabled (rec2 says it records)",
+        "!document.getElementById('rec-mark').disabled && !document.getElementById('rec-stop').disabled",
+        Duration::from_secs(10),
+    )
+    .await;
     // Real clicks land where the element is on screen: bring the controls back into view.
     cdp.eval("document.getElementById('recording').scrollIntoView({block: 'center'})").await;
     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -683,7 +740,9 @@ async fn studio_shows_hostile_status_replies_as_text_in_a_real_browser() {
         if cmd == "record_stop" {
             cdp.click("#rec-stop").await;
         }
-        let r = cdp.until(&format!("the {cmd} reply"), &format!("window.studio.replies.find(r => r.cmd === '{cmd}')"), Duration::from_secs(20)).await;
+        let r = cdp
+            .until(&format!("the {cmd} reply"), &format!("window.studio.replies.find(r => r.cmd === '{cmd}')"), Duration::from_secs(20))
+            .await;
         assert_eq!(r["ok"], false, "nobody serves {exact}: {r}");
         let e = r["error"].as_str().unwrap_or("");
         assert!(e.contains("no answer") && e.contains(&exact), "{cmd}: {r}");
