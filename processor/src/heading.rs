@@ -48,6 +48,7 @@ use std::f64::consts::{LN_2, PI, TAU};
 use std::fmt;
 use std::str::FromStr;
 
+use crate::interp::lerp_extrapolated;
 use mocap_body::rotation::{from_wxyz, to_wxyz, Rot};
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 
@@ -370,7 +371,8 @@ fn axis_unit(axis: [f64; 3], segment: Segment) -> Result<Unit<Vector3<f64>>, Hea
     Unit::try_new(v, 1e-9).ok_or(HeadingError::BadAxis { segment, axis })
 }
 
-fn rz(angle: f64) -> Rot {
+/// The turn about the vertical by `angle` (rad): how δ is applied, `Rz(δ) ⊗ q_child`.
+pub(crate) fn rz(angle: f64) -> Rot {
     UnitQuaternion::from_axis_angle(&Vector3::z_axis(), angle)
 }
 
@@ -922,10 +924,10 @@ pub fn correct_hinge(
             latest += 1;
         }
         let state = if out.estimates[latest].index <= i { out.estimates[latest].state } else { HeadingState::Waiting };
-        let delta_filt = interp(&times, &filt, t);
-        out.delta.push(interp(&times, &raw, t));
+        let delta_filt = lerp_extrapolated(&times, &filt, t);
+        out.delta.push(lerp_extrapolated(&times, &raw, t));
         out.delta_filt.push(delta_filt);
-        out.rating.push(interp(&times, &rating, t));
+        out.rating.push(lerp_extrapolated(&times, &rating, t));
         out.state.push(state);
         // The quaternion was validated by push.
         let q = from_wxyz(input.q_child[i]).unwrap_or_else(Rot::identity);
@@ -956,18 +958,6 @@ fn unwrap(values: impl Iterator<Item = f64>) -> Vec<f64> {
     out
 }
 
-/// Linear interpolation through (xs, ys), extrapolated from the end segments (at least 2 points).
-fn interp(xs: &[f64], ys: &[f64], x: f64) -> f64 {
-    if xs.len() < 2 {
-        return ys.first().copied().unwrap_or(0.0);
-    }
-    // The segment whose upper end is the first xs ≥ x, clipped to the ends (scipy's choice).
-    let hi = xs.partition_point(|&v| v < x).clamp(1, xs.len() - 1);
-    let lo = hi - 1;
-    let slope = (ys[hi] - ys[lo]) / (xs[hi] - xs[lo]);
-    slope * (x - xs[lo]) + ys[lo]
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -985,15 +975,6 @@ mod tests {
     fn unwrap_removes_jumps() {
         let u = unwrap([0.1, TAU - 0.1, 0.2].into_iter());
         assert!((u[1] + 0.1).abs() < 1e-12 && (u[2] - 0.2).abs() < 1e-12, "{u:?}");
-    }
-
-    #[test]
-    fn interp_extrapolates_like_scipy() {
-        let xs = [0.0, 1.0, 3.0];
-        let ys = [0.0, 2.0, 4.0];
-        assert_eq!(interp(&xs, &ys, -1.0), -2.0);
-        assert_eq!(interp(&xs, &ys, 2.0), 3.0);
-        assert_eq!(interp(&xs, &ys, 4.0), 5.0);
     }
 
     #[test]

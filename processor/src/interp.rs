@@ -23,6 +23,19 @@ pub fn slerp(a: &Rot, b: &Rot, s: f64) -> Rot {
     UnitQuaternion::from_quaternion(Quaternion::from(coords))
 }
 
+/// The series `(xs, ys)` (sorted `xs`) linearly interpolated at `x`, extrapolated from the end
+/// segments (scipy's `interp1d(fill_value="extrapolate")`); one point: its value, none: 0.
+pub fn lerp_extrapolated(xs: &[f64], ys: &[f64], x: f64) -> f64 {
+    if xs.len() < 2 {
+        return ys.first().copied().unwrap_or(0.0);
+    }
+    // The segment whose upper end is the first xs ≥ x, clipped to the ends.
+    let hi = xs.partition_point(|&v| v < x).clamp(1, xs.len() - 1);
+    let lo = hi - 1;
+    let slope = (ys[hi] - ys[lo]) / (xs[hi] - xs[lo]);
+    slope * (x - xs[lo]) + ys[lo]
+}
+
 /// For each time in `at` (sorted), the index `j` and weight `s` such that the value there is
 /// `v[j]·(1−s) + v[j+1]·s`; before the first / after the last stamp the end value is held (`s` = 0).
 /// `t` must be sorted and non-empty.
@@ -128,6 +141,15 @@ pub fn unwrap_series(e: &mut [[f64; 3]]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn lerp_extrapolated_extends_the_end_segments_like_scipy() {
+        let xs = [0.0, 1.0, 3.0];
+        let ys = [0.0, 2.0, 4.0];
+        assert_eq!(lerp_extrapolated(&xs, &ys, -1.0), -2.0);
+        assert_eq!(lerp_extrapolated(&xs, &ys, 2.0), 3.0);
+        assert_eq!(lerp_extrapolated(&xs, &ys, 4.0), 5.0);
+    }
     use mocap_body::rotation::{from_euler_zyx, EulerZyx};
 
     #[test]

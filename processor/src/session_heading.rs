@@ -32,11 +32,12 @@ use std::path::PathBuf;
 
 use mocap_body::rotation::{from_wxyz, to_euler_zyx, to_wxyz, Rot};
 use mocap_body::Body;
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use serde_json::{json, Value};
 
+use crate::heading::rz;
 use crate::heading::{HeadingSettings, HeadingState, HingeAxes, JointAxes, JointHeading, JointSample, TwoDofAxes};
-use crate::interp::slerp;
+use crate::interp::{lerp_extrapolated, slerp};
 use crate::raw_session::{io_err, FrameReader, SessionError, SpoolFile};
 use crate::session_fuse::QuatWriter;
 use crate::tpose::MeanRotation;
@@ -219,10 +220,6 @@ fn rot(q: [f64; 4]) -> Option<Rot> {
     from_wxyz(q)
 }
 
-fn rz(angle: f64) -> Rot {
-    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), angle)
-}
-
 /// The ZYX yaw, rad (EulerZyx is in degrees).
 fn yaw(q: &Rot) -> f64 {
     to_euler_zyx(q).yaw.to_radians()
@@ -235,18 +232,6 @@ fn slerp_pair(a: [f64; 4], b: [f64; 4], s: f64) -> Option<Rot> {
 
 fn lerp3(a: [f64; 3], b: [f64; 3], s: f64) -> [f64; 3] {
     std::array::from_fn(|j| a[j] + (b[j] - a[j]) * s)
-}
-
-/// Linear interpolation through the estimation instants, extrapolated from the end segments (as
-/// `correct_hinge`).
-fn interp(xs: &[f64], ys: &[f64], x: f64) -> f64 {
-    if xs.len() < 2 {
-        return ys.first().copied().unwrap_or(0.0);
-    }
-    let hi = xs.partition_point(|&v| v < x).clamp(1, xs.len() - 1);
-    let lo = hi - 1;
-    let slope = (ys[hi] - ys[lo]) / (xs[hi] - xs[lo]);
-    slope * (x - xs[lo]) + ys[lo]
 }
 
 fn r3(v: [f64; 3]) -> [f64; 3] {
@@ -626,7 +611,7 @@ fn correct_pair(
         let q = v.six.and_then(rot).and_then(|qc| {
             let (a, b, s) = off.at(v.t)?;
             let o = slerp_pair(a.1, b.1, s)?;
-            let q = o * rz(interp(&times, &filt, v.t)) * qc;
+            let q = o * rz(lerp_extrapolated(&times, &filt, v.t)) * qc;
             let q = to_wxyz(&q);
             q.iter().all(|x| x.is_finite()).then_some(q)
         });

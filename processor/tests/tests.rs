@@ -20,3 +20,13 @@ mod summary;
 mod truth;
 #[path = "suite/vqf_broad.rs"]
 mod vqf_broad;
+
+/// The reference Python (`$MOCAP_REF_PYTHON`, else `python3`; deploy/install-test-deps.sh builds
+/// one) on which `check` — a Python snippet that exits 0 when the packages a test needs are there —
+/// succeeds; `None` when neither has them (the test then prints SKIPPED).
+fn ref_python(check: &str) -> Option<String> {
+    let candidates: Vec<String> = std::env::var("MOCAP_REF_PYTHON").into_iter().chain(["python3".to_string()]).collect();
+    candidates
+        .into_iter()
+        .find(|py| std::process::Command::new(py).args(["-c", check]).output().map(|o| o.status.success()).unwrap_or(false))
+}

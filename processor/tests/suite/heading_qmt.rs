@@ -180,15 +180,25 @@ fn relative_error_deg(h: &Hinge, i: usize, q_child: [f64; 4]) -> f64 {
     truth.angle_to(&est).to_degrees()
 }
 
+/// The largest relative-orientation error of the uncorrected 6D child after 10 s (the drift injected).
+fn uncorrected_max_deg(h: &Hinge) -> f64 {
+    (0..h.t.len()).filter(|&i| h.t[i] >= 10.0).map(|i| relative_error_deg(h, i, h.q6d[1][i])).fold(0.0, f64::max)
+}
+
+/// Mean and max relative-orientation error of the corrected child over `from..to` s (all finite).
+fn corrected_error_deg(h: &Hinge, corrected: &[[f64; 4]], from: f64, to: f64) -> (f64, f64) {
+    let errs: Vec<f64> =
+        (0..h.t.len()).filter(|&i| h.t[i] >= from && h.t[i] < to).map(|i| relative_error_deg(h, i, corrected[i])).collect();
+    assert!(errs.iter().all(|e| e.is_finite()), "an error over {from}–{to} s is not finite");
+    (errs.iter().sum::<f64>() / errs.len() as f64, errs.iter().copied().fold(0.0, f64::max))
+}
+
+/// The spans reported: after the first window, the filter's slope still converging; after the
+/// 15° step at 20 s; converged.
+const SPANS: [(f64, f64, &str); 3] = [(10.0, 20.0, "10–20 s"), (20.0, 30.0, "20–30 s (15° step at 20 s)"), (30.0, SECONDS, "30–60 s")];
+
 fn python_with_qmt() -> Option<String> {
-    let candidates: Vec<String> = std::env::var("MOCAP_REF_PYTHON").into_iter().chain(["python3".to_string()]).collect();
-    candidates.into_iter().find(|py| {
-        Command::new(py)
-            .args(["-c", "import importlib.metadata as m, numpy, scipy, qmt, sys; sys.exit(0 if m.version('qmt') == '0.2.4' else 3)"])
-            .output()
-            .map(|o| o.status.success())
-            .unwrap_or(false)
-    })
+    crate::ref_python("import importlib.metadata as m, numpy, scipy, qmt, sys; sys.exit(0 if m.version('qmt') == '0.2.4' else 3)")
 }
 
 fn read_csv(path: &std::path::Path) -> Vec<Vec<f64>> {
@@ -309,18 +319,12 @@ fn issue23_two_dof_heading_correction_equals_qmt_heading_correction() {
 #[test]
 fn issue23_two_dof_heading_correction_removes_the_heading_drift_from_the_elbow() {
     let h = simulate_elbow();
-    let before = (0..h.t.len()).filter(|&i| h.t[i] >= 10.0).map(|i| relative_error_deg(&h, i, h.q6d[1][i])).fold(0.0, f64::max);
+    let before = uncorrected_max_deg(&h);
     assert!(before > 20.0, "the injected drift should be tens of degrees, is {before}°");
     let out = correct_hinge(&HeadingSettings::default(), h.axes, inputs(&h)).expect("correct_hinge");
     let mut line = format!("elbow relative-orientation error: uncorrected max {before:.1}° after 10 s; 2-DoF corrected");
-    for (from, to, what) in [(10.0, 20.0, "10–20 s"), (20.0, 30.0, "20–30 s (15° step at 20 s)"), (30.0, SECONDS, "30–60 s")] {
-        let errs: Vec<f64> = (0..h.t.len())
-            .filter(|&i| h.t[i] >= from && h.t[i] < to)
-            .map(|i| relative_error_deg(&h, i, out.q_child_corrected[i]))
-            .collect();
-        assert!(errs.iter().all(|e| e.is_finite()), "not finite");
-        let mean = errs.iter().sum::<f64>() / errs.len() as f64;
-        let max = errs.iter().copied().fold(0.0, f64::max);
+    for (from, to, what) in SPANS {
+        let (mean, max) = corrected_error_deg(&h, &out.q_child_corrected, from, to);
         write!(line, "; {what} mean {mean:.2}° max {max:.2}°").unwrap();
         if from >= 30.0 {
             // Measured 1.46° mean, 5.6° max: the 2-DoF window observes δ less well than the knee's
@@ -334,24 +338,15 @@ fn issue23_two_dof_heading_correction_removes_the_heading_drift_from_the_elbow()
 #[test]
 fn issue23_hinge_heading_correction_removes_the_heading_drift_from_the_knee() {
     let h = simulate();
-    // (from, to, what): after the first window, the filter's slope still converging; after the 15°
-    // step at 20 s; converged.
-    let spans = [(10.0, 20.0, "10–20 s"), (20.0, 30.0, "20–30 s (15° step at 20 s)"), (30.0, SECONDS, "30–60 s")];
-    let before = (0..h.t.len()).filter(|&i| h.t[i] >= 10.0).map(|i| relative_error_deg(&h, i, h.q6d[1][i])).fold(0.0, f64::max);
+    let before = uncorrected_max_deg(&h);
     assert!(before > 20.0, "the injected drift should be tens of degrees, is {before}°");
     println!("knee relative-orientation error without correction: max {before:.1}° after 10 s");
     for constraint in [HingeConstraint::Euler1d, HingeConstraint::Corr1d, HingeConstraint::Proj] {
         let settings = HeadingSettings { constraint, ..HeadingSettings::default() };
         let out = correct_hinge(&settings, h.axes, inputs(&h)).expect("correct_hinge");
         let mut line = format!("{constraint}: corrected");
-        for (from, to, what) in spans {
-            let errs: Vec<f64> = (0..h.t.len())
-                .filter(|&i| h.t[i] >= from && h.t[i] < to)
-                .map(|i| relative_error_deg(&h, i, out.q_child_corrected[i]))
-                .collect();
-            assert!(errs.iter().all(|e| e.is_finite()), "{constraint}: not finite");
-            let mean = errs.iter().sum::<f64>() / errs.len() as f64;
-            let max = errs.iter().copied().fold(0.0, f64::max);
+        for (from, to, what) in SPANS {
+            let (mean, max) = corrected_error_deg(&h, &out.q_child_corrected, from, to);
             write!(line, "; {what} mean {mean:.2}° max {max:.2}°").unwrap();
             if from >= 30.0 {
                 // The 6D orientations' own noise (0.2° per axis per sensor, white) is in these.

@@ -20,14 +20,7 @@ fn bin() -> Command {
 }
 
 fn python_with_vqf() -> Option<String> {
-    let candidates: Vec<String> = std::env::var("MOCAP_REF_PYTHON").into_iter().chain(["python3".to_string()]).collect();
-    candidates.into_iter().find(|py| {
-        Command::new(py)
-            .args(["-c", "import importlib.metadata as m, numpy, vqf, sys; sys.exit(0 if m.version('vqf') == '2.1.2' else 3)"])
-            .output()
-            .map(|o| o.status.success())
-            .unwrap_or(false)
-    })
+    crate::ref_python("import importlib.metadata as m, numpy, vqf, sys; sys.exit(0 if m.version('vqf') == '2.1.2' else 3)")
 }
 
 /// (trial, BROAD's published VQF 9D RMSE, x-io Madgwick β 0.12 RMSE) from madgwick_reference.csv.

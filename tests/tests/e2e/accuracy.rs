@@ -383,48 +383,9 @@ fn joint_errors(out_csv: &Path, t0_ms: f64, start_us: u64, from_s: f64, to_s: f6
 /// sou-sim (6 units of `format`) → sou-bridge → mocap-record → `mocap-process run --tpose`; the
 /// joint errors against the simulator's motion, and the sim's report.
 async fn chain(format: &str, seconds: u32, d: &Path, session: &zenoh::Session, loc: &str) -> (JointErrors, serde_json::Value) {
-    let rig = format!("acc{format}");
-    let z = ["--connect", loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
-    let dir = d.join(format!("sim-{format}"));
-    std::fs::create_dir_all(&dir).unwrap();
-    let glob = format!("{}/ttySOU*{}", dir.display(), if format == "v3" { "@500000" } else { "" });
-    let mut a = vec!["--rig", rig.as_str(), "--port", &glob, "--rescan", "0.2"];
-    a.extend_from_slice(&z);
-    let _bridge = Proc::start("sou-bridge", &a, d);
-    let out = d.join(format!("sessions-{format}"));
-    let mut a = vec!["run", "--out", out.to_str().unwrap(), "--rig", &rig, "--recorder", "rec", "--name", "take"];
-    a.extend_from_slice(&z);
-    let _rec = Proc::start("mocap-record", &a, d);
-    let status = keys::recorder_status(&rig, "rec");
-    eventually(Duration::from_secs(30), || query_json(session, &status, None)).await.expect("recorder status");
-    let secs = seconds.to_string();
-    let mut sim = Proc::start(
-        "sou-sim",
-        &["--count", "6", "--format", format, "--dir", dir.to_str().unwrap(), "--duration", &secs, "--boot", "0.1"],
-        d,
-    );
-    let (ok, report) = sim.wait_output(Duration::from_secs(seconds as u64 + 30));
-    assert!(ok, "sou-sim {format}: {}", sim.stderr_text());
-    let report: serde_json::Value = serde_json::from_str(report.trim()).unwrap();
-    tokio::time::sleep(Duration::from_millis(1000)).await;
-    // Stopping writes the session out: give it longer than query_json's 2 s.
-    let replies = session.get(keys::recorder_control(&rig, "rec")).payload("stop").timeout(Duration::from_secs(60)).await.unwrap();
-    let reply = replies.recv_async().await.expect("a reply to stop");
-    let r: serde_json::Value = serde_json::from_slice(&reply.result().expect("stop succeeded").payload().to_bytes()).unwrap();
-    assert_eq!(r["ok"], true, "{r}");
-    let take = out.join("take");
-    let processed = d.join(format!("{format}.csv"));
-    // T-pose: motion time 0–3 s; the session's time 0 is its first sample (≈ 0.1 s after the sim's start).
-    let mut p = Proc::start(
-        "mocap-process",
-        &["run", take.to_str().unwrap(), "-o", processed.to_str().unwrap(), "--tpose", "1:2.5", "--rate", "60"],
-        d,
-    );
-    let (ok, _) = p.wait_output(Duration::from_secs(120));
-    assert!(ok, "mocap-process run ({format}): {}", p.stderr_text());
+    let (take, report) = record(format, format, seconds, &[], d, session, loc).await;
     let start_us = report[0]["start_us"].as_u64().unwrap();
-    let t0 = first_clean_ms(&take.join("raw.csv"));
-    (joint_errors(&processed, t0, start_us, 6.0, seconds as f64 - 0.5), report)
+    (run_errors(&take, format, start_us, 6.0, seconds as f64 - 0.5, d), report)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -466,9 +427,10 @@ async fn regression_issue12_joint_angles_from_v3_units_and_from_v1_madgwick_unit
     assert!(mean(&v3.rotation) < mean(&v1.rotation), "VQF on v3 units is not better than Madgwick on v1 units");
 }
 
-/// sou-sim (6 v3 units, `extra` arguments) → sou-bridge → mocap-record: the recorded session
-/// directory, the sim's report and `run`'s time 0 (ms) of the recorded session.
-async fn record_v3(
+/// sou-sim (6 units of `format`, `extra` arguments) → sou-bridge → mocap-record on rig `acc<tag>`:
+/// the recorded session directory and the sim's report.
+async fn record(
+    format: &str,
     tag: &str,
     seconds: u32,
     extra: &[&str],
@@ -480,7 +442,7 @@ async fn record_v3(
     let z = ["--connect", loc, "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"];
     let dir = d.join(format!("sim-{tag}"));
     std::fs::create_dir_all(&dir).unwrap();
-    let glob = format!("{}/ttySOU*@500000", dir.display());
+    let glob = format!("{}/ttySOU*{}", dir.display(), if format == "v3" { "@500000" } else { "" });
     let mut a = vec!["--rig", rig.as_str(), "--port", &glob, "--rescan", "0.2"];
     a.extend_from_slice(&z);
     let _bridge = Proc::start("sou-bridge", &a, d);
@@ -491,13 +453,14 @@ async fn record_v3(
     let status = keys::recorder_status(&rig, "rec");
     eventually(Duration::from_secs(30), || query_json(session, &status, None)).await.expect("recorder status");
     let secs = seconds.to_string();
-    let mut args = vec!["--count", "6", "--format", "v3", "--dir", dir.to_str().unwrap(), "--duration", &secs, "--boot", "0.1"];
+    let mut args = vec!["--count", "6", "--format", format, "--dir", dir.to_str().unwrap(), "--duration", &secs, "--boot", "0.1"];
     args.extend_from_slice(extra);
     let mut sim = Proc::start("sou-sim", &args, d);
     let (ok, report) = sim.wait_output(Duration::from_secs(seconds as u64 + 30));
     assert!(ok, "sou-sim {tag}: {}", sim.stderr_text());
     let report: serde_json::Value = serde_json::from_str(report.trim()).unwrap();
     tokio::time::sleep(Duration::from_millis(1000)).await;
+    // Stopping writes the session out: give it longer than query_json's 2 s.
     let replies = session.get(keys::recorder_control(&rig, "rec")).payload("stop").timeout(Duration::from_secs(60)).await.unwrap();
     let reply = replies.recv_async().await.expect("a reply to stop");
     let r: serde_json::Value = serde_json::from_slice(&reply.result().expect("stop succeeded").payload().to_bytes()).unwrap();
@@ -515,7 +478,9 @@ fn fuse_to(take: &Path, out: &Path, args: &[&str], d: &Path) {
     println!("fuse {args:?}:\n{}", p.stderr_text());
 }
 
-/// `mocap-process run --tpose 1:2.5 --rate 60` on a session; its joint errors from `from_s`.
+/// `mocap-process run --tpose 1:2.5 --rate 60` on a session; its joint errors from `from_s`. The
+/// simulator holds the T-pose for motion time 0–3 s; the session's time 0 is its first sample
+/// (≈ 0.1 s after the sim's start).
 fn run_errors(take: &Path, name: &str, start_us: u64, from_s: f64, to_s: f64, d: &Path) -> JointErrors {
     let processed = d.join(format!("{name}.csv"));
     let mut p = Proc::start(
@@ -557,8 +522,8 @@ async fn regression_issue23_magnets_on_forearm_and_shin_heading_from_the_joints(
     let seconds = 40;
     let (from_s, to_s) = (12.0, seconds as f64 - 0.5);
     let magnets = ["--magnet", "N1_1:10:40:27,0,0", "--magnet", "N3_1:10:40:0,23,0"];
-    let (take_m, rep_m) = record_v3("mag", seconds, &magnets, d, &session, &loc).await;
-    let (take_n, rep_n) = record_v3("nomag", seconds, &[], d, &session, &loc).await;
+    let (take_m, rep_m) = record("v3", "mag", seconds, &magnets, d, &session, &loc).await;
+    let (take_n, rep_n) = record("v3", "nomag", seconds, &[], d, &session, &loc).await;
     let start_m = rep_m[0]["start_us"].as_u64().unwrap();
     let start_n = rep_n[0]["start_us"].as_u64().unwrap();
     let tp = ["--filter", "vqf", "--tpose", "1:2.5"];

@@ -368,6 +368,15 @@ fn base64_decode(s: &str) -> Vec<u8> {
         .collect()
 }
 
+/// True (and a SKIP line printed for `test`) when there is no chromium to drive.
+fn no_chromium(test: &str) -> bool {
+    let missing = chromium().is_none();
+    if missing {
+        println!("SKIP {test}: no chromium (apt-get install chromium chromium-driver; deploy/install-test-deps.sh installs it)");
+    }
+    missing
+}
+
 /// Where the screenshot is kept: $MOCAP_ARTEFACTS, else the cargo target's tmp dir.
 fn artefact(name: &str) -> PathBuf {
     let dir = std::env::var_os("MOCAP_ARTEFACTS").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_TARGET_TMPDIR")));
@@ -377,8 +386,7 @@ fn artefact(name: &str) -> PathBuf {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn studio_in_a_real_browser() {
-    if chromium().is_none() {
-        println!("SKIP studio_in_a_real_browser: no chromium (apt-get install chromium chromium-driver; deploy/install-test-deps.sh installs it)");
+    if no_chromium("studio_in_a_real_browser") {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -597,8 +605,7 @@ fn big_reply() -> String {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn studio_shows_hostile_status_replies_as_text_in_a_real_browser() {
-    if chromium().is_none() {
-        println!("SKIP studio_shows_hostile_status_replies_as_text_in_a_real_browser: no chromium (apt-get install chromium chromium-driver; deploy/install-test-deps.sh installs it)");
+    if no_chromium("studio_shows_hostile_status_replies_as_text_in_a_real_browser") {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
