@@ -2,8 +2,11 @@
 //!
 //! A stream is one SOU of one rig within one bridge epoch. Every sequence number from the session's
 //! start to its end is, at the end, exactly one of: received (live or recovered) or lost (by range,
-//! with a reason). Zenoh's delivery is never trusted on its own (see the zenoh-ext late-joiner bug in
-//! FACTS.md): gaps are found here and filled explicitly from the bridge's history.
+//! with a reason). Zenoh's delivery is never trusted on its own: zenoh-ext 1.10.2's
+//! AdvancedSubscriber, joining late with history and recovery, loses a source's pre-join history in
+//! about half of the runs without reporting a miss (see the e2e test
+//! `bridge::the_streams_speak_zenoh_ext_advanced_publisher_protocol`). Gaps are found here and
+//! filled explicitly from the bridge's history.
 
 use std::collections::BTreeSet;
 use std::time::Instant;

@@ -32,8 +32,8 @@
 //! `express` costs 10× in throughput and gains nothing in p99 latency at 12 × 100 Hz). A put finding
 //! its link's queue full waits at most Zenoh's `wait_before_drop` (1 ms), once per congestion
 //! episode (Zenoh then marks the queue congested and drops at once until it drains), so a put never
-//! stalls the bridge on a stalled link (FACTS.md: with `Block` a put can stall its caller for
-//! seconds; tested at full raw rate: `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units`).
+//! stalls the bridge on a stalled link (with `Block` a put can stall its caller for seconds, measured on
+//! loopback with zenoh 1.10.2; tested at full raw rate: `recorder::a_stalled_link_never_slows_the_bridge_reading_raw_units`).
 //! A dropped sample is still in the hub's history, which the cache and the history queryable both
 //! serve, and the end-to-end sequence numbers reveal the gap.
 //!

@@ -423,7 +423,8 @@ async fn the_streams_speak_zenoh_ext_advanced_publisher_protocol() {
 
     // A late joiner with zenoh-ext's history (`_max`): the newest 40, then live, unbroken. History
     // alone: with `recovery` or `detect_late_publishers` too, zenoh-ext 1.10.2 loses a source's
-    // pre-join history in about half of the runs, whoever publishes (FACTS.md, zenoh-ext late joiner).
+    // pre-join history in about half of the runs, whoever publishes (zenoh-ext's advanced_subscriber.rs buffers
+    // live samples only while any query is pending, not while this source's is; no miss is reported).
     let late: Arc<Mutex<Vec<u64>>> = Default::default();
     let lt = late.clone();
     let joined_at = live.lock().unwrap().last().unwrap().0;
